@@ -1,0 +1,110 @@
+"""Payloads published on pubsub topics and sent to subscribers.
+
+Each payload is a frozen msgspec Struct; its class name is the ``type`` a
+subscriber sees on the wire (PROTOCOL.md "Event") and filters on.
+
+Example::
+
+    pubsub.publish(["sensor", "arm"], JointState(names=["j1"], positions=[0.1],
+                                                 velocities=[0.0], efforts=[0.0]))
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Any
+
+import msgspec
+
+
+class Payload(msgspec.Struct, frozen=True, kw_only=True):
+    """Base of every published payload. `type_name` is what goes on the wire."""
+
+    @classmethod
+    def type_name(cls) -> str:
+        return cls.__name__
+
+
+class JointState(Payload, frozen=True, kw_only=True):
+    """Present state of some joints, SI units (rad, rad/s, N·m; m for prismatic).
+
+    `estimated` is true when positions come from a motion estimate rather than a
+    sensor (open-loop PWM servos).
+    """
+
+    names: list[str]
+    positions: list[float]
+    velocities: list[float]
+    efforts: list[float]
+    estimated: bool = False
+
+
+class Transition(Payload, frozen=True, kw_only=True):
+    """A change of the reported, operational or safety state."""
+
+    from_: str = msgspec.field(name="from")
+    to: str
+    kind: str = "operational"  # "operational" or "safety"
+
+
+class CommandStatus(str, Enum):
+    STARTED = "started"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class CommandEvent(Payload, frozen=True, kw_only=True):
+    """Lifecycle of one execution, on ``["command", name, id]``."""
+
+    status: CommandStatus
+    data: dict[str, Any] = {}
+
+
+class BeginMotion(Payload, frozen=True, kw_only=True):
+    """A joint starts moving toward a target (``["actuator", joint]``)."""
+
+    initial_position: float
+    target_position: float
+    expected_arrival: float  # unix seconds
+
+
+class EndMotion(Payload, frozen=True, kw_only=True):
+    position: float
+    reached: bool = True
+
+
+class HardwareError(Payload, frozen=True, kw_only=True):
+    """A bus fault (``["safety", "error"]``)."""
+
+    bus: str
+    device: int | str | None = None
+    kind: str
+    message: str
+
+
+class BusState(str, Enum):
+    STARTING = "starting"
+    UP = "up"
+    DEGRADED = "degraded"
+    DOWN = "down"
+
+
+class BusStatus(Payload, frozen=True, kw_only=True):
+    """Health of a bus (``["bus", name]``)."""
+
+    state: BusState
+    reason: str = ""
+
+
+class ParameterChanged(Payload, frozen=True, kw_only=True):
+    name: str
+    old: Any
+    new: Any
+
+
+class Text(Payload, frozen=True, kw_only=True):
+    """Free-form message a command may publish or send to itself."""
+
+    text: str
+    data: dict[str, Any] = {}

@@ -1,0 +1,33 @@
+"""Bus drivers, one package per bus kind. See `drivers.base.Bus`.
+
+Example::
+
+    from drivers import bus_class
+    cls = bus_class("feetech")      # -> drivers.feetech.bus.FeetechBus
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from drivers.base import Bus
+
+#: driver name -> "module:class"; imported lazily so `bbd --sim` never imports serial SDKs
+DRIVERS: dict[str, str] = {
+    "feetech": "drivers.feetech.bus:FeetechBus",
+    "dynamixel": "drivers.dynamixel.bus:DynamixelBus",
+    "pca9685": "drivers.pca9685.bus:PCA9685Bus",
+    "mujoco": "drivers.mujoco.bus:MujocoBus",
+}
+
+
+def bus_class(driver: str) -> type[Bus]:
+    """The Bus subclass for a driver name; KeyError names the known drivers."""
+    try:
+        target = DRIVERS[driver]
+    except KeyError:
+        raise KeyError(f"unknown driver {driver!r}; expected one of: {', '.join(DRIVERS)}") from None
+    module, _, attr = target.partition(":")
+    cls = getattr(importlib.import_module(module), attr)
+    assert isinstance(cls, type) and issubclass(cls, Bus)
+    return cls

@@ -1,0 +1,457 @@
+"""The bus: one transport, one thread, a fixed-rate loop.
+
+A driver subclasses `Bus` and implements the hooks (`open`, `close`, `read`,
+`write`, `torque`, and optionally `emergency_stop`, `prepare_emergency`,
+`pace`). The base class owns the thread, the loop, retries, health, the
+heartbeat the watchdog checks, and the hand-off of readings to the asyncio
+loop. Hooks run on the bus thread only: it is the only code that touches the
+port. The event loop talks to the bus through `set_goals` (thread-safe, never
+blocks) and `call` (a one-off operation queued to the thread, answered with a
+future the loop awaits).
+
+Example (a driver)::
+
+    class EchoBus(Bus):
+        driver = "echo"
+        def open(self) -> None: self._pos = {a.joint: 0.0 for a in self.actuators}
+        def close(self) -> None: pass
+        def read(self) -> dict[str, Sample]:
+            return {j: Sample(p, 0.0, 0.0) for j, p in self._pos.items()}
+        def write(self, goals, velocities) -> None: self._pos.update(goals)
+        def torque(self, on: bool) -> None: pass
+
+Example (the loop side)::
+
+    bus.start(loop, on_state=publish, on_fault=watchdog.fault, on_status=status)
+    await bus.ready            # open() + handshake finished (or raised)
+    await bus.arm()            # goals := present positions, then torque on
+    bus.set_goals({"shoulder_pan": 0.5})
+    await bus.disarm()         # torque off; True when confirmed
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import collections
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future as ThreadFuture
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+from bbd.config import ActuatorConfig, BusConfig
+from bbd.errors import BusFault
+from bbd.messages import BusState
+
+log = logging.getLogger("bbd.bus")
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One joint's present state in SI units."""
+
+    position: float
+    velocity: float = 0.0
+    effort: float = 0.0
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """An actuator resolved against its joint: what a driver needs to map
+    joint space (rad or m) to servo units and to clamp goals.
+
+    `lower`/`upper` are the joint limits (rad or m), `max_velocity` the joint's
+    velocity limit (rad/s or m/s; None = unlimited).
+    """
+
+    name: str
+    joint: str
+    config: ActuatorConfig
+    lower: float
+    upper: float
+    max_velocity: float | None = None
+    max_effort: float | None = None
+    joint_type: str = "revolute"
+
+    @property
+    def id(self) -> int:
+        return self.config.id
+
+    def clamp(self, position: float) -> float:
+        return min(max(position, self.lower), self.upper)
+
+
+@dataclass
+class BusStats:
+    """Loop timings; read from the event loop (copies of plain numbers)."""
+
+    ticks: int = 0
+    missed_ticks: int = 0
+    failed_ticks: int = 0
+    retries: int = 0
+    errors_by_device: dict[str, int] = field(default_factory=dict)
+    lateness_us: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=2048)
+    )
+    tick_cpu_us: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=2048)
+    )
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: Sequence[float], p: float) -> float:
+            if not values:
+                return 0.0
+            s = sorted(values)
+            return s[min(len(s) - 1, int(p * len(s)))]
+
+        late = list(self.lateness_us)
+        cpu = list(self.tick_cpu_us)
+        return {
+            "ticks": self.ticks,
+            "missed_ticks": self.missed_ticks,
+            "failed_ticks": self.failed_ticks,
+            "retries": self.retries,
+            "errors_by_device": dict(self.errors_by_device),
+            "lateness_us": {
+                "p50": pct(late, 0.5),
+                "p99": pct(late, 0.99),
+                "max": max(late, default=0.0),
+            },
+            "tick_cpu_us": {"p50": pct(cpu, 0.5), "p99": pct(cpu, 0.99)},
+        }
+
+
+StateSink = Callable[[dict[str, Sample], float, bool], None]  # samples, unix ts, estimated
+FaultSink = Callable[[BusFault], None]
+StatusSink = Callable[[BusState, str], None]
+
+
+class Bus(abc.ABC):
+    """Base class of every bus (hardware or simulated). See the module doc."""
+
+    driver: ClassVar[str] = ""
+    #: True when positions are estimated (open loop), e.g. PCA9685
+    estimated: ClassVar[bool] = False
+
+    def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
+        self.name = name
+        self.config = config
+        self.actuators: list[Actuator] = list(actuators)
+        self.by_joint: dict[str, Actuator] = {a.joint: a for a in self.actuators}
+        self.period = 1.0 / config.rate_hz
+        self.stats = BusStats()
+        self.state = BusState.STARTING
+        self.torque_on = False
+        #: monotonic time of the last completed tick; the watchdog reads it
+        self.last_beat = time.monotonic()
+        self._goals: dict[str, float] = {}
+        self._velocities: dict[str, float | None] = {}
+        self._goals_dirty = False
+        self._lock = threading.Lock()
+        self._ops: queue.SimpleQueue[tuple[Callable[[], Any], ThreadFuture[Any]]] = (
+            queue.SimpleQueue()
+        )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._on_state: StateSink | None = None
+        self._on_fault: FaultSink | None = None
+        self._on_status: StatusSink | None = None
+        self._latest: dict[str, Sample] = {}
+        self._latest_ts = 0.0
+        self._handoff_pending = False
+        self._ready: ThreadFuture[None] = ThreadFuture()
+        self.fault: BusFault | None = None
+
+    # ---- hooks: run on the bus thread only -------------------------------------------
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Open the transport and handshake: ping every actuator and check its
+        model. Raise `BusFault` when a servo is missing or of the wrong model."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Close the transport. Must not raise."""
+
+    @abc.abstractmethod
+    def read(self) -> dict[str, Sample]:
+        """One read of present state for every joint (SI units). Raise
+        `BusFault(transient=True)` for a lost or corrupt reply."""
+
+    @abc.abstractmethod
+    def write(self, goals: Mapping[str, float], velocities: Mapping[str, float | None]) -> None:
+        """One write of goal positions (already clamped, SI units) and optional
+        profile velocities (rad/s; None = the joint's limit)."""
+
+    @abc.abstractmethod
+    def torque(self, on: bool) -> None:
+        """Torque on or off for every actuator on the bus."""
+
+    def prepare_emergency(self) -> None:
+        """Called on the bus thread at arm time: open whatever `emergency_stop`
+        needs (for serial buses, a second fd on the same port)."""
+
+    def emergency_stop(self) -> None:
+        """Torque off through a fresh, stateless path that does not need the
+        bus thread (it may be wedged). Runs on a short-lived thread of its own.
+        Raise when the torque-off could not be sent."""
+        raise NotImplementedError(f"{self.driver} bus has no emergency path")
+
+    def pace(self, deadline: float) -> float:
+        """Wait until the next tick's `deadline` (monotonic) and return the
+        time now. Simulation overrides this for fast and lockstep modes."""
+        now = time.monotonic()
+        if deadline > now:
+            time.sleep(deadline - now)
+            now = time.monotonic()
+        return now
+
+    # ---- loop side ---------------------------------------------------------------------
+
+    @property
+    def ready(self) -> asyncio.Future[None]:
+        """Resolves when `open` finished; raises its `BusFault` when it failed."""
+        return asyncio.wrap_future(self._ready)
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_state: StateSink,
+        on_fault: FaultSink,
+        on_status: StatusSink | None = None,
+    ) -> None:
+        """Start the bus thread. Readings arrive through `on_state` on the loop,
+        coalesced (a slow loop sees the newest reading, never a queue of old
+        ones); a fatal fault arrives once through `on_fault`."""
+        self._loop, self._on_state, self._on_fault = loop, on_state, on_fault
+        self._on_status = on_status
+        self._stop.clear()
+        self._ready = ThreadFuture()
+        self.fault = None
+        self._thread = threading.Thread(target=self._run, name=f"bus-{self.name}", daemon=True)
+        self._thread.start()
+
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def set_goals(
+        self, goals: Mapping[str, float], velocity: float | Mapping[str, float] | None = None
+    ) -> dict[str, float]:
+        """Set goal positions (SI units) for joints on this bus; clamped to the
+        joint limits. Never blocks; written on the next tick. Returns the
+        clamped goals."""
+        clamped: dict[str, float] = {}
+        with self._lock:
+            for joint, value in goals.items():
+                act = self.by_joint[joint]
+                clamped[joint] = self._goals[joint] = act.clamp(float(value))
+                v = velocity.get(joint) if isinstance(velocity, Mapping) else velocity
+                if v is not None and act.max_velocity is not None:
+                    v = min(abs(v), act.max_velocity)
+                self._velocities[joint] = v
+            self._goals_dirty = True
+        return clamped
+
+    def goals(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self._goals)
+
+    async def call(self, fn: Callable[[], T], timeout: float | None = 5.0) -> T:
+        """Run `fn` on the bus thread between ticks (ping, scan, config writes)."""
+        fut: ThreadFuture[T] = ThreadFuture()
+        if not self.alive():
+            raise BusFault(self.name, "bus thread is not running", fault="down")
+        self._ops.put((fn, fut))
+        return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+
+    async def arm(self, timeout: float = 2.0) -> None:
+        """Goals := present positions, written, then torque on (never a jump to
+        a stale target); prepares the emergency path."""
+
+        def op() -> None:
+            present = self._retry(self.read)
+            with self._lock:
+                self._goals = {j: self.by_joint[j].clamp(s.position) for j, s in present.items()}
+                self._velocities = {j: None for j in present}
+                self._goals_dirty = False
+                goals, vels = dict(self._goals), dict(self._velocities)
+            self.write(goals, vels)
+            self.prepare_emergency()
+            self.torque(True)
+            self.torque_on = True
+
+        await self.call(op, timeout)
+
+    async def disarm(self, timeout: float = 1.0) -> bool:
+        """Torque off. Through the bus thread when it answers in time, else
+        through `emergency_stop` on a thread of its own. True when confirmed."""
+
+        def op() -> None:
+            self.torque(False)
+            self.torque_on = False
+            with self._lock:
+                self._goals_dirty = False
+
+        try:
+            await self.call(op, timeout)
+            return True
+        except Exception as e:
+            log.warning("bus %s: torque off through the bus thread failed (%s); "
+                        "using the emergency path", self.name, e)
+        return await self.emergency_disarm(timeout)
+
+    async def emergency_disarm(self, timeout: float = 1.0) -> bool:
+        """Torque off through `emergency_stop` on a fresh thread."""
+        fut: ThreadFuture[None] = ThreadFuture()
+
+        def run() -> None:
+            try:
+                self.emergency_stop()
+                fut.set_result(None)
+            except BaseException as e:  # noqa: BLE001 - reported through the future
+                fut.set_exception(e)
+
+        threading.Thread(target=run, name=f"estop-{self.name}", daemon=True).start()
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+        except Exception as e:
+            log.error("bus %s: emergency torque off failed: %s", self.name, e)
+            return False
+        self.torque_on = False
+        return True
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Ask the thread to stop and join it (call from a worker, not the loop,
+        when the join may take long). The thread closes the transport."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    # ---- the thread --------------------------------------------------------------------
+
+    def _set_state(self, state: BusState, reason: str = "") -> None:
+        if state is self.state:
+            return
+        self.state = state
+        if self._on_status is not None and self._loop is not None:
+            self._loop.call_soon_threadsafe(self._on_status, state, reason)
+
+    def _run(self) -> None:
+        try:
+            self.open()
+        except BaseException as e:
+            fault = e if isinstance(e, BusFault) else BusFault(self.name, f"open failed: {e!r}")
+            self._ready.set_exception(fault)
+            self._set_state(BusState.DOWN, fault.message)
+            self._die(fault)
+            return
+        self._ready.set_result(None)
+        self._set_state(BusState.UP)
+        try:
+            self._loop_forever()
+        except BaseException as e:
+            fault = e if isinstance(e, BusFault) else BusFault(
+                self.name, f"bus loop crashed: {e!r}", fault="exception")
+            self._set_state(BusState.DOWN, fault.message)
+            self._die(fault)
+            return
+        finally:
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - close must not mask the fault
+                log.exception("bus %s: close failed", self.name)
+
+    def _die(self, fault: BusFault) -> None:
+        self.fault = fault
+        if self._on_fault is not None and self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._on_fault, fault)
+
+    def _retry(self, fn: Callable[[], T]) -> T:
+        for attempt in range(self.config.retries + 1):
+            try:
+                return fn()
+            except BusFault as e:
+                if not e.transient or attempt == self.config.retries:
+                    raise
+                self.stats.retries += 1
+                key = str(e.device)
+                self.stats.errors_by_device[key] = self.stats.errors_by_device.get(key, 0) + 1
+        raise AssertionError("unreachable")
+
+    def _loop_forever(self) -> None:
+        deadline = time.monotonic()
+        failing_since: float | None = None
+        consecutive_failures = 0
+        while not self._stop.is_set():
+            deadline += self.period
+            while True:
+                try:
+                    fn, fut = self._ops.get_nowait()
+                except queue.Empty:
+                    break
+                if fut.set_running_or_notify_cancel():
+                    try:
+                        fut.set_result(fn())
+                    except BaseException as e:  # noqa: BLE001 - answered through the future
+                        fut.set_exception(e)
+            t0 = time.thread_time()
+            try:
+                with self._lock:
+                    dirty = self._goals_dirty and self.torque_on
+                    goals, vels = dict(self._goals), dict(self._velocities)
+                    self._goals_dirty = False
+                if dirty:
+                    self._retry(lambda: self.write(goals, vels))
+                samples = self._retry(self.read)
+            except BusFault as e:
+                if not e.transient:
+                    raise
+                self.stats.failed_ticks += 1
+                consecutive_failures += 1
+                now = time.monotonic()
+                failing_since = failing_since or now
+                if consecutive_failures >= self.config.degraded_after:
+                    self._set_state(BusState.DEGRADED, e.message)
+                if now - failing_since >= self.config.down_after:
+                    raise BusFault(self.name, f"no good tick for {now - failing_since:.2f} s: "
+                                   f"{e.message}", device=e.device, fault="down") from e
+            else:
+                consecutive_failures, failing_since = 0, None
+                if self.state is not BusState.UP:
+                    self._set_state(BusState.UP, "recovered")
+                self._hand_off(samples)
+            self.stats.tick_cpu_us.append((time.thread_time() - t0) * 1e6)
+            self.stats.ticks += 1
+            self.last_beat = time.monotonic()
+            now = self.pace(deadline)
+            late = now - deadline
+            self.stats.lateness_us.append(max(0.0, late) * 1e6)
+            if late > self.period:  # skip the ticks we missed rather than bursting
+                missed = int(late / self.period)
+                self.stats.missed_ticks += missed
+                deadline += missed * self.period
+
+    def _hand_off(self, samples: dict[str, Sample]) -> None:
+        with self._lock:
+            self._latest, self._latest_ts = samples, time.time()
+            if self._handoff_pending or self._loop is None:
+                return
+            self._handoff_pending = True
+        try:
+            self._loop.call_soon_threadsafe(self._deliver)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    def _deliver(self) -> None:
+        with self._lock:
+            samples, ts = self._latest, self._latest_ts
+            self._handoff_pending = False
+        if self._on_state is not None:
+            self._on_state(samples, ts, self.estimated)

@@ -1,0 +1,1 @@
+"""feetech bus driver."""

@@ -1,0 +1,1 @@
+"""pca9685 bus driver."""
