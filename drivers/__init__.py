@@ -26,7 +26,8 @@ def bus_class(driver: str) -> type[Bus]:
     try:
         target = DRIVERS[driver]
     except KeyError:
-        raise KeyError(f"unknown driver {driver!r}; expected one of: {', '.join(DRIVERS)}") from None
+        known = ", ".join(DRIVERS)
+        raise KeyError(f"unknown driver {driver!r}; expected one of: {known}") from None
     module, _, attr = target.partition(":")
     cls = getattr(importlib.import_module(module), attr)
     assert isinstance(cls, type) and issubclass(cls, Bus)

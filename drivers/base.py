@@ -34,6 +34,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
+import contextlib
 import logging
 import queue
 import threading
@@ -315,7 +316,7 @@ class Bus(abc.ABC):
             try:
                 self.emergency_stop()
                 fut.set_result(None)
-            except BaseException as e:  # noqa: BLE001 - reported through the future
+            except BaseException as e:
                 fut.set_exception(e)
 
         threading.Thread(target=run, name=f"estop-{self.name}", daemon=True).start()
@@ -365,7 +366,7 @@ class Bus(abc.ABC):
         finally:
             try:
                 self.close()
-            except Exception:  # noqa: BLE001 - close must not mask the fault
+            except Exception:
                 log.exception("bus %s: close failed", self.name)
 
     def _die(self, fault: BusFault) -> None:
@@ -399,7 +400,7 @@ class Bus(abc.ABC):
                 if fut.set_running_or_notify_cancel():
                     try:
                         fut.set_result(fn())
-                    except BaseException as e:  # noqa: BLE001 - answered through the future
+                    except BaseException as e:
                         fut.set_exception(e)
             t0 = time.thread_time()
             try:
@@ -408,7 +409,7 @@ class Bus(abc.ABC):
                     goals, vels = dict(self._goals), dict(self._velocities)
                     self._goals_dirty = False
                 if dirty:
-                    self._retry(lambda: self.write(goals, vels))
+                    self._retry(lambda g=goals, v=vels: self.write(g, v))
                 samples = self._retry(self.read)
             except BusFault as e:
                 if not e.transient:
@@ -444,10 +445,8 @@ class Bus(abc.ABC):
             if self._handoff_pending or self._loop is None:
                 return
             self._handoff_pending = True
-        try:
+        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
             self._loop.call_soon_threadsafe(self._deliver)
-        except RuntimeError:  # loop closed during shutdown
-            pass
 
     def _deliver(self) -> None:
         with self._lock:
