@@ -1,12 +1,54 @@
 """Daemon and robot files (TOML) decoded into strict msgspec Structs.
 
-HARDWARE SECTION (written first as the contract between the runtime and the
-drivers; the rest of the robot file model is added around it).
+A robot file is decoded into the ``*File`` Structs below (unknown keys are
+rejected), unit strings are turned into SI floats, every cross-reference is
+checked, and the result is a `bbd.robot.Robot`. Any problem is a
+`bbd.errors.ConfigError` naming the file, the key path and what was expected.
+
+Example::
+
+    robot = load_robot("etc/robots/so101.toml")
+    robot = load_robot_text('name = "r"\n', file="<test>")
+    daemon = load_daemon_config("/etc/bbd/bbd.toml")
 """
 
 from __future__ import annotations
 
+import importlib
+import inspect
+import math
+import re
+import tomllib
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
 import msgspec
+
+from bbd.errors import ConfigError
+from bbd.robot import (
+    DEFAULT_CATEGORY,
+    DISARMED,
+    IDLE,
+    RESERVED_STATES,
+    ArgType,
+    ArgumentSpec,
+    CommandSpec,
+    Geometry,
+    GeometryKind,
+    Inertial,
+    Joint,
+    JointType,
+    Limits,
+    Link,
+    Origin,
+    Robot,
+    Topology,
+)
+
+T = TypeVar("T")
 
 
 class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -81,3 +123,721 @@ class SimulationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True)
     rate_hz: float = 100.0  # bus rate of the simulated bus
     kp: float = 20.0  # default position-servo gain (N·m/rad) of generated actuators
     kv: float = 0.5  # default damping gain (N·m·s/rad)
+
+
+# ---- units ---------------------------------------------------------------------------------
+
+
+class Dimension(StrEnum):
+    """What a numeric field measures; decides which unit strings it accepts."""
+
+    ANGLE = "angle"
+    LENGTH = "length"
+    ANGULAR_VELOCITY = "angular velocity"
+    VELOCITY = "velocity"
+    MASS = "mass"
+    TORQUE = "torque"
+    FORCE = "force"
+    TIME = "time"
+
+
+_DEG = math.pi / 180.0
+#: unit -> (dimension, factor to SI). Keys are matched after removing spaces.
+UNITS: dict[str, tuple[Dimension, float]] = {
+    "rad": (Dimension.ANGLE, 1.0),
+    "deg": (Dimension.ANGLE, _DEG),
+    "°": (Dimension.ANGLE, _DEG),
+    "m": (Dimension.LENGTH, 1.0),
+    "cm": (Dimension.LENGTH, 0.01),
+    "mm": (Dimension.LENGTH, 0.001),
+    "rad/s": (Dimension.ANGULAR_VELOCITY, 1.0),
+    "deg/s": (Dimension.ANGULAR_VELOCITY, _DEG),
+    "°/s": (Dimension.ANGULAR_VELOCITY, _DEG),
+    "rpm": (Dimension.ANGULAR_VELOCITY, 2.0 * math.pi / 60.0),
+    "m/s": (Dimension.VELOCITY, 1.0),
+    "cm/s": (Dimension.VELOCITY, 0.01),
+    "mm/s": (Dimension.VELOCITY, 0.001),
+    "kg": (Dimension.MASS, 1.0),
+    "g": (Dimension.MASS, 0.001),
+    "N*m": (Dimension.TORQUE, 1.0),
+    "N·m": (Dimension.TORQUE, 1.0),
+    "Nm": (Dimension.TORQUE, 1.0),
+    "N": (Dimension.FORCE, 1.0),
+    "s": (Dimension.TIME, 1.0),
+    "ms": (Dimension.TIME, 0.001),
+    "min": (Dimension.TIME, 60.0),
+}
+
+_QUANTITY = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(.*?)\s*$")
+
+Number = float | str
+
+
+def parse_quantity(value: Any, dimension: Dimension, path: str, file: str = "") -> float:
+    """A number (SI already) or a string with a unit -> SI float.
+
+    Example::
+
+        parse_quantity("90 deg", Dimension.ANGLE, "joints.j.limit.upper")  # 1.5707...
+    """
+    if isinstance(value, bool):
+        raise ConfigError(file, path, f"expected a number or a {dimension.value}, got {value!r}")
+    if isinstance(value, int | float):
+        number = float(value)
+    elif isinstance(value, str):
+        m = _QUANTITY.match(value)
+        if m is None:
+            raise ConfigError(
+                file, path, f"expected a number with a {dimension.value} unit, got {value!r}"
+            )
+        number = float(m.group(1))
+        unit = m.group(2).replace(" ", "")
+        if unit:
+            known = UNITS.get(unit)
+            if known is None:
+                raise ConfigError(
+                    file, path, f"unknown unit {unit!r}; expected a {dimension.value} unit: "
+                    + ", ".join(u for u, (d, _) in UNITS.items() if d is dimension),
+                )
+            dim, factor = known
+            if dim is not dimension:
+                raise ConfigError(
+                    file, path, f"{unit!r} is a {dim.value} unit; expected a {dimension.value}"
+                    " unit: " + ", ".join(u for u, (d, _) in UNITS.items() if d is dimension),
+                )
+            number *= factor
+    else:
+        raise ConfigError(file, path, f"expected a number or a {dimension.value}, got {value!r}")
+    if not math.isfinite(number):
+        raise ConfigError(file, path, f"expected a finite number, got {value!r}")
+    return number
+
+
+# ---- robot file Structs (what the TOML may contain) ------------------------------------------
+
+
+class _Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class OriginFile(_Strict):
+    xyz: list[Number] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy: list[Number] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+class InertiaFile(_Strict):
+    ixx: float = 1e-4
+    iyy: float = 1e-4
+    izz: float = 1e-4
+    ixy: float = 0.0
+    ixz: float = 0.0
+    iyz: float = 0.0
+
+
+class GeometryFile(_Strict):
+    shape: Literal["box", "cylinder", "sphere", "mesh"]
+    size: list[Number] = []
+    mesh: str | None = None
+    origin: OriginFile | None = None
+    rgba: list[float] | None = None
+
+
+class LinkFile(_Strict):
+    mass: Number | None = None
+    com: list[Number] | None = None
+    inertia: InertiaFile | None = None
+    visual: GeometryFile | None = None
+    collision: GeometryFile | None = None
+
+
+class LimitFile(_Strict):
+    lower: Number | None = None
+    upper: Number | None = None
+    velocity: Number | None = None
+    effort: Number | None = None
+
+
+class JointFile(_Strict):
+    type: Literal["revolute", "continuous", "prismatic", "fixed"]
+    parent: str
+    child: str
+    origin: OriginFile | None = None
+    axis: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    limit: LimitFile | None = None
+    damping: float = 0.0
+    friction: float = 0.0
+    home: Number | None = None
+
+
+class StateFile(_Strict):
+    doc: str = ""
+
+
+class CategoryFile(_Strict):
+    concurrency_limit: int = 1
+    doc: str = ""
+
+
+class ArgumentFile(_Strict):
+    type: Literal["float", "int", "bool", "str", "list", "map"]
+    required: bool = False
+    default: Any = None
+    doc: str = ""
+    choices: list[Any] | None = None
+
+
+class CommandFile(_Strict):
+    handler: str
+    doc: str = ""
+    category: str = DEFAULT_CATEGORY
+    allowed_states: list[str] = msgspec.field(default_factory=lambda: [IDLE])
+    cancel: list[str] = []
+    timeout: Number | None = None
+    options: dict[str, Any] = {}
+    # converted entry by entry so errors can name the argument
+    arguments: dict[str, dict[str, Any]] = {}
+
+
+class RobotFile(_Strict):
+    """The top level of a robot file. Tables keyed by name are converted entry
+    by entry (msgspec reports a dict key as ``[...]``; we want the name)."""
+
+    name: str
+    doc: str = ""
+    initial_state: str = IDLE
+    urdf: str | None = None
+    states: dict[str, dict[str, Any]] = {}
+    categories: dict[str, dict[str, Any]] = {}
+    commands: dict[str, dict[str, Any]] = {}
+    links: dict[str, dict[str, Any]] = {}
+    joints: dict[str, dict[str, Any]] = {}
+    buses: dict[str, dict[str, Any]] = {}
+    actuators: dict[str, dict[str, Any]] = {}
+    simulation: dict[str, Any] | None = None
+    parameters: dict[str, Any] = {}
+
+
+# ---- decoding with key paths -----------------------------------------------------------------
+
+_MSGSPEC_AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?P<at>[^`]*)`)?$", re.S)
+_UNKNOWN_FIELD = re.compile(r"^Object contains unknown field `(?P<field>[^`]*)`$")
+_MISSING_FIELD = re.compile(r"^Object missing required field `(?P<field>[^`]*)`$")
+
+
+def _struct_at(tp: Any, segments: Sequence[str]) -> Any:
+    """The Struct type found at a msgspec path below `tp` (for listing keys)."""
+    for seg in segments:
+        tp = _unwrap_struct(tp)
+        if tp is None:
+            return None
+        hints = typing.get_type_hints(tp)
+        if seg not in hints:
+            return None
+        tp = hints[seg]
+    return _unwrap_struct(tp)
+
+
+def _unwrap_struct(tp: Any) -> Any:
+    if isinstance(tp, type) and issubclass(tp, msgspec.Struct):
+        return tp
+    for arg in typing.get_args(tp):
+        found = _unwrap_struct(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _join(prefix: str, rest: str) -> str:
+    if not rest:
+        return prefix
+    if not prefix:
+        return rest.lstrip(".")
+    return prefix + rest if rest.startswith("[") else prefix + "." + rest.lstrip(".")
+
+
+def convert(value: Any, tp: type[T], path: str, file: str) -> T:
+    """msgspec.convert with errors turned into ConfigError(file, key path, ...).
+
+    Example::
+
+        convert({"concurrency_limit": "x"}, CategoryFile, "categories.motion", "r.toml")
+        # ConfigError: r.toml: categories.motion.concurrency_limit: expected int, got str
+    """
+    try:
+        return msgspec.convert(value, tp, strict=True)
+    except msgspec.ValidationError as e:
+        m = _MSGSPEC_AT.match(str(e))
+        assert m is not None
+        msg, at = m.group("msg"), m.group("at") or ""
+        segments = [s for s in re.split(r"\.|\[\d+\]", at) if s]
+        unknown = _UNKNOWN_FIELD.match(msg)
+        if unknown:
+            field_name = unknown.group("field")
+            st = _struct_at(tp, segments)
+            expected = (
+                "; expected one of: " + ", ".join(st.__struct_fields__) if st is not None else ""
+            )
+            raise ConfigError(file, _join(_join(path, at), field_name),
+                              f"unknown key{expected}") from None
+        missing = _MISSING_FIELD.match(msg)
+        if missing:
+            raise ConfigError(file, _join(_join(path, at), missing.group("field")),
+                              "required key is missing") from None
+        text = msg.replace("`", "")
+        text = text[0].lower() + text[1:] if text else text
+        raise ConfigError(file, _join(path, at), text) from None
+
+
+def _table(value: Any, path: str, file: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(file, path, f"expected a table, got {type(value).__name__}")
+    return value
+
+
+# ---- building the Robot ----------------------------------------------------------------------
+
+
+class _Builder:
+    def __init__(self, raw: RobotFile, file: str) -> None:
+        self.raw = raw
+        self.file = file
+
+    def err(self, path: str, message: str) -> ConfigError:
+        return ConfigError(self.file, path, message)
+
+    def q(self, value: Any, dim: Dimension, path: str) -> float:
+        return parse_quantity(value, dim, path, self.file)
+
+    def vec3(self, values: Sequence[Any], dim: Dimension, path: str) -> tuple[float, float, float]:
+        if len(values) != 3:
+            raise self.err(path, f"expected 3 numbers, got {len(values)}")
+        x, y, z = (self.q(v, dim, f"{path}[{i}]") for i, v in enumerate(values))
+        return (x, y, z)
+
+    def origin(self, o: OriginFile | None, path: str) -> Origin:
+        if o is None:
+            return Origin()
+        return Origin(self.vec3(o.xyz, Dimension.LENGTH, path + ".xyz"),
+                      self.vec3(o.rpy, Dimension.ANGLE, path + ".rpy"))
+
+    def geometry(self, g: GeometryFile | None, path: str) -> Geometry | None:
+        if g is None:
+            return None
+        kind = GeometryKind(g.shape)
+        expected = {GeometryKind.BOX: 3, GeometryKind.CYLINDER: 2, GeometryKind.SPHERE: 1}
+        if kind is GeometryKind.MESH:
+            if not g.mesh:
+                raise self.err(path + ".mesh", "a mesh shape needs a mesh file")
+            size = tuple(float(v) if not isinstance(v, str) else self.q(v, Dimension.LENGTH,
+                         f"{path}.size[{i}]") for i, v in enumerate(g.size))
+        else:
+            n = expected[kind]
+            if len(g.size) != n:
+                raise self.err(path + ".size", f"a {kind.value} needs {n} sizes, got {len(g.size)}")
+            size = tuple(self.q(v, Dimension.LENGTH, f"{path}.size[{i}]")
+                         for i, v in enumerate(g.size))
+            if any(s <= 0 for s in size):
+                raise self.err(path + ".size", "sizes must be positive")
+        rgba: tuple[float, float, float, float] | None = None
+        if g.rgba is not None:
+            if len(g.rgba) != 4:
+                raise self.err(path + ".rgba", f"expected 4 numbers, got {len(g.rgba)}")
+            rgba = (g.rgba[0], g.rgba[1], g.rgba[2], g.rgba[3])
+        return Geometry(kind=kind, size=size, mesh=g.mesh,
+                        origin=self.origin(g.origin, path + ".origin"), rgba=rgba)
+
+    def link(self, name: str, raw: Any) -> Link:
+        path = f"links.{name}"
+        lf = convert(_table(raw, path, self.file), LinkFile, path, self.file)
+        inertial = None
+        if lf.mass is not None or lf.inertia is not None or lf.com is not None:
+            mass = self.q(lf.mass, Dimension.MASS, path + ".mass") if lf.mass is not None else 0.1
+            if mass <= 0:
+                raise self.err(path + ".mass", f"expected a positive mass, got {mass}")
+            com = self.vec3(lf.com, Dimension.LENGTH, path + ".com") if lf.com else (0.0,) * 3
+            i = lf.inertia or InertiaFile()
+            inertial = Inertial(mass=mass, origin=Origin(xyz=(com[0], com[1], com[2])),
+                                inertia=(i.ixx, i.iyy, i.izz, i.ixy, i.ixz, i.iyz))
+        return Link(name=name, inertial=inertial,
+                    visual=self.geometry(lf.visual, path + ".visual"),
+                    collision=self.geometry(lf.collision, path + ".collision"))
+
+    def joint(self, name: str, raw: Any, links: Mapping[str, Link]) -> Joint:
+        path = f"joints.{name}"
+        jf = convert(_table(raw, path, self.file), JointFile, path, self.file)
+        jtype = JointType(jf.type)
+        for key in ("parent", "child"):
+            ref = getattr(jf, key)
+            if ref not in links:
+                raise self.err(f"{path}.{key}", f"unknown link {ref!r}; expected one of: "
+                               + (", ".join(links) or "(no links defined)"))
+        if jf.parent == jf.child:
+            raise self.err(path + ".child", "a joint cannot connect a link to itself")
+        prismatic = jtype is JointType.PRISMATIC
+        pos_dim = Dimension.LENGTH if prismatic else Dimension.ANGLE
+        vel_dim = Dimension.VELOCITY if prismatic else Dimension.ANGULAR_VELOCITY
+        eff_dim = Dimension.FORCE if prismatic else Dimension.TORQUE
+        limit = Limits()
+        if jf.limit is not None:
+            lp = path + ".limit"
+            lo = self.q(jf.limit.lower, pos_dim, lp + ".lower") if jf.limit.lower is not None \
+                else None
+            hi = self.q(jf.limit.upper, pos_dim, lp + ".upper") if jf.limit.upper is not None \
+                else None
+            if lo is not None and hi is not None and lo > hi:
+                raise self.err(lp, f"lower ({lo}) is above upper ({hi})")
+            vel = self.q(jf.limit.velocity, vel_dim, lp + ".velocity") \
+                if jf.limit.velocity is not None else None
+            eff = self.q(jf.limit.effort, eff_dim, lp + ".effort") \
+                if jf.limit.effort is not None else None
+            for key, v in (("velocity", vel), ("effort", eff)):
+                if v is not None and v <= 0:
+                    raise self.err(f"{lp}.{key}", f"expected a positive number, got {v}")
+            limit = Limits(lower=lo, upper=hi, velocity=vel, effort=eff)
+        if len(jf.axis) != 3:
+            raise self.err(path + ".axis", f"expected 3 numbers, got {len(jf.axis)}")
+        norm = math.sqrt(sum(a * a for a in jf.axis))
+        if norm == 0 and jtype is not JointType.FIXED:
+            raise self.err(path + ".axis", "the axis must not be zero")
+        axis = (jf.axis[0], jf.axis[1], jf.axis[2])
+        if norm > 0:
+            axis = (axis[0] / norm, axis[1] / norm, axis[2] / norm)
+        home = self.q(jf.home, pos_dim, path + ".home") if jf.home is not None else 0.0
+        if jf.home is not None and (
+            (limit.lower is not None and home < limit.lower)
+            or (limit.upper is not None and home > limit.upper)
+        ):
+            raise self.err(path + ".home", f"home {home} is outside the joint limits "
+                           f"[{limit.lower}, {limit.upper}]")
+        return Joint(name=name, type=jtype, parent=jf.parent, child=jf.child,
+                     origin=self.origin(jf.origin, path + ".origin"), axis=axis, limit=limit,
+                     damping=jf.damping, friction=jf.friction, home=home)
+
+    def topology(self) -> Topology:
+        raw = self.raw
+        if raw.urdf is not None:
+            if raw.links or raw.joints:
+                raise self.err("urdf", "give either urdf or [links]/[joints], not both")
+            raise self.err("urdf", "URDF import is not supported yet; describe the topology "
+                           "with [links] and [joints]")
+        links = {name: self.link(name, v) for name, v in raw.links.items()}
+        joints = {name: self.joint(name, v, links) for name, v in raw.joints.items()}
+        parent_of: dict[str, str] = {}
+        for j in joints.values():
+            if j.child in parent_of:
+                raise self.err(f"joints.{j.name}.child", f"link {j.child!r} already has a "
+                               f"parent joint {parent_of[j.child]!r}; the topology must be a tree")
+            parent_of[j.child] = j.name
+        if links:
+            roots = [name for name in links if name not in parent_of]
+            if len(roots) != 1:
+                raise self.err("links", "the topology must have exactly one root link (a link "
+                               f"that is no joint's child); found {len(roots)}: "
+                               + (", ".join(roots) or "none (a cycle)"))
+            topo = Topology(links=links, joints=joints)
+            reached = {topo.root} | {j.child for j in topo.tree_order()}
+            unreached = [n for n in links if n not in reached]
+            if unreached:
+                raise self.err("joints", "links not connected to the root (a cycle?): "
+                               + ", ".join(unreached))
+            return topo
+        return Topology(links=links, joints=joints)
+
+    def states(self) -> dict[str, str]:
+        states = {DISARMED: "not armed: torque off", IDLE: "armed and ready"}
+        for name, v in self.raw.states.items():
+            path = f"states.{name}"
+            if name in RESERVED_STATES:
+                raise self.err(path, f"{name!r} is reserved (a safety state or the reported "
+                               "'executing'); choose another name")
+            sf = convert(_table(v, path, self.file), StateFile, path, self.file)
+            states[name] = sf.doc or states.get(name, "")
+        return states
+
+    def categories(self) -> dict[str, int]:
+        cats = {DEFAULT_CATEGORY: 1}
+        for name, v in self.raw.categories.items():
+            path = f"categories.{name}"
+            cf = convert(_table(v, path, self.file), CategoryFile, path, self.file)
+            if cf.concurrency_limit < 1:
+                raise self.err(path + ".concurrency_limit",
+                               f"expected an integer >= 1, got {cf.concurrency_limit}")
+            cats[name] = cf.concurrency_limit
+        return cats
+
+    def import_handler(self, ref: str, path: str) -> Any:
+        module_name, sep, attr = ref.partition(":")
+        if not sep or not module_name or not attr:
+            raise self.err(path, f"expected 'module:attr', got {ref!r}")
+        try:
+            module = importlib.import_module(module_name)
+        except Exception as e:  # any import failure is a config error
+            raise self.err(path, f"cannot import module {module_name!r}: "
+                           f"{type(e).__name__}: {e}") from None
+        obj: Any = module
+        for part in attr.split("."):
+            try:
+                obj = getattr(obj, part)
+            except AttributeError:
+                raise self.err(path, f"module {module_name!r} has no attribute {attr!r}") \
+                    from None
+        from bbd.command import Command  # late: bbd.command imports this module's users
+
+        if isinstance(obj, type) and issubclass(obj, Command):
+            return obj
+        if inspect.iscoroutinefunction(obj):
+            return obj
+        raise self.err(path, f"{ref!r} is neither a bbd.command.Command subclass nor an "
+                       "async def handler(goal, ctx)")
+
+    def argument(self, cmd: str, name: str, raw: Any) -> ArgumentSpec:
+        path = f"commands.{cmd}.arguments.{name}"
+        af = convert(_table(raw, path, self.file), ArgumentFile, path, self.file)
+        spec = ArgumentSpec(name=name, type=ArgType(af.type), required=af.required,
+                            default=af.default, doc=af.doc,
+                            choices=tuple(af.choices) if af.choices is not None else None)
+        from bbd.command import check_argument
+
+        for i, choice in enumerate(spec.choices or ()):
+            reason = check_argument(spec, choice)[1]
+            if reason:
+                raise self.err(f"{path}.choices[{i}]", reason)
+        if af.default is not None:
+            if af.required:
+                raise self.err(path + ".default", "a required argument cannot have a default")
+            reason = check_argument(spec, af.default)[1]
+            if reason:
+                raise self.err(path + ".default", reason)
+        return spec
+
+    def command(self, name: str, raw: Any, states: Mapping[str, str],
+                categories: Mapping[str, int]) -> CommandSpec:
+        path = f"commands.{name}"
+        cf = convert(_table(raw, path, self.file), CommandFile, path, self.file)
+        handler = self.import_handler(cf.handler, path + ".handler")
+        if cf.category not in categories:
+            raise self.err(path + ".category", f"unknown category {cf.category!r}; expected "
+                           "one of: " + ", ".join(categories))
+        allowed = self.expand(cf.allowed_states, states, path + ".allowed_states", "state")
+        cancel = self.expand(cf.cancel, categories, path + ".cancel", "category")
+        timeout = None
+        if cf.timeout is not None:
+            timeout = self.q(cf.timeout, Dimension.TIME, path + ".timeout")
+            if timeout <= 0:
+                raise self.err(path + ".timeout", f"expected a positive time, got {timeout}")
+        arguments: dict[str, ArgumentSpec] = {}
+        declared: Mapping[str, ArgumentSpec] = getattr(handler, "arguments", {}) or {}
+        arguments.update(declared)
+        for arg_name, v in cf.arguments.items():
+            arguments[arg_name] = self.argument(name, arg_name, v)
+        # handler options: checked against __init__ without running it
+        if isinstance(handler, type):
+            try:
+                inspect.signature(handler).bind(**cf.options)
+            except TypeError as e:
+                raise self.err(path + ".options", f"options do not fit {cf.handler}: {e}") \
+                    from None
+            for opt in getattr(handler, "state_options", ()):
+                target = cf.options.get(opt)
+                if target is None:
+                    raise self.err(f"{path}.options.{opt}", "required option is missing "
+                                   "(a state name)")
+                if target not in states:
+                    raise self.err(f"{path}.options.{opt}", f"unknown state {target!r}; "
+                                   "expected one of: " + ", ".join(states))
+        elif cf.options:
+            raise self.err(path + ".options", "a plain async handler takes no options")
+        doc = cf.doc or (inspect.getdoc(handler) or "").split("\n\n")[0].strip()
+        return CommandSpec(name=name, handler=handler, handler_ref=cf.handler,
+                           options=dict(cf.options), category=cf.category,
+                           allowed_states=allowed, cancel=cancel, timeout=timeout,
+                           arguments=arguments, doc=doc)
+
+    def expand(self, values: Sequence[str], known: Mapping[str, Any], path: str,
+               what: str) -> tuple[str, ...]:
+        out: list[str] = []
+        for i, v in enumerate(values):
+            if v == "*":
+                out.extend(k for k in known if k not in out)
+            elif v not in known:
+                raise self.err(f"{path}[{i}]", f"unknown {what} {v!r}; expected '*' or one "
+                               "of: " + ", ".join(known))
+            elif v not in out:
+                out.append(v)
+        return tuple(out)
+
+    def build(self, source: Path | None) -> Robot:
+        from bbd.commands import Arm, Disarm
+
+        raw = self.raw
+        topology = self.topology()
+        states = self.states()
+        if raw.initial_state not in states or raw.initial_state == DISARMED:
+            raise self.err("initial_state", f"unknown state {raw.initial_state!r}; expected "
+                           "one of: " + ", ".join(s for s in states if s != DISARMED))
+        categories = self.categories()
+        commands = {name: self.command(name, v, states, categories)
+                    for name, v in raw.commands.items()}
+        for base, what in ((Arm, "arm"), (Disarm, "disarm")):
+            which = [c for c in commands.values()
+                     if isinstance(c.handler, type) and issubclass(c.handler, base)]
+            if len(which) > 1:
+                raise self.err(f"commands.{which[1].name}.handler", f"at most one {what} "
+                               f"command is allowed; {which[0].name!r} already is one")
+            if base is Arm and which and DISARMED not in which[0].allowed_states:
+                raise self.err(f"commands.{which[0].name}.allowed_states",
+                               "the arm command must be allowed in 'disarmed'")
+        buses = {name: convert(_table(v, f"buses.{name}", self.file), BusConfig,
+                               f"buses.{name}", self.file) for name, v in raw.buses.items()}
+        actuators: dict[str, ActuatorConfig] = {}
+        driven: dict[str, str] = {}
+        ids: dict[tuple[str, int], str] = {}
+        for name, v in raw.actuators.items():
+            path = f"actuators.{name}"
+            a = convert(_table(v, path, self.file), ActuatorConfig, path, self.file)
+            if a.bus not in buses:
+                raise self.err(path + ".bus", f"unknown bus {a.bus!r}; expected one of: "
+                               + (", ".join(buses) or "(no buses defined)"))
+            joint = topology.joints.get(a.joint)
+            if joint is None:
+                raise self.err(path + ".joint", f"unknown joint {a.joint!r}; expected one of: "
+                               + (", ".join(topology.joints) or "(no joints defined)"))
+            if not joint.movable:
+                raise self.err(path + ".joint", f"joint {a.joint!r} is fixed; an actuator "
+                               "needs a movable joint")
+            if a.joint in driven:
+                raise self.err(path + ".joint", f"joint {a.joint!r} is already driven by "
+                               f"actuator {driven[a.joint]!r}")
+            if (a.bus, a.id) in ids:
+                raise self.err(path + ".id", f"id {a.id} is already used on bus {a.bus!r} by "
+                               f"actuator {ids[(a.bus, a.id)]!r}")
+            driven[a.joint] = name
+            ids[(a.bus, a.id)] = name
+            actuators[name] = a
+        simulation = None
+        if raw.simulation is not None:
+            simulation = convert(raw.simulation, SimulationConfig, "simulation", self.file)
+        return Robot(name=raw.name, topology=topology, states=states,
+                     initial_state=raw.initial_state, categories=categories,
+                     commands=commands, buses=buses, actuators=actuators,
+                     simulation=simulation, source=source, parameters=dict(raw.parameters))
+
+
+def _parse_toml(text: str, file: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(file, "", f"not valid TOML: {e}") from None
+
+
+def load_robot_text(text: str, file: str = "<string>", source: Path | None = None) -> Robot:
+    """Decode and validate a robot file's text.
+
+    Example::
+
+        robot = load_robot_text('name = "demo"\\n[commands.noop]\\nhandler = "bbd.commands:Noop"')
+    """
+    raw = convert(_parse_toml(text, file), RobotFile, "", file)
+    return _Builder(raw, file).build(source)
+
+
+def load_robot(path: str | Path) -> Robot:
+    """Load a robot file; `ConfigError` names the file, key path and expectation.
+
+    Example::
+
+        robot = load_robot("/etc/bbd/robots/so101.toml")
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(str(p), "", f"cannot read: {e.strerror or e}") from None
+    return load_robot_text(text, file=str(p), source=p.resolve())
+
+
+# ---- the daemon file -------------------------------------------------------------------------
+
+
+class AccessConfig(_Strict):
+    """``[access]``: who is an operator or an observer (user names, ``@group``).
+
+    Empty lists mean the defaults of PROTOCOL.md "Access".
+    """
+
+    operators: list[str] = []
+    observers: list[str] = []
+
+
+class DaemonConfig(_Strict):
+    """The daemon TOML (``/etc/bbd/bbd.toml``).
+
+    Example::
+
+        socket = "/run/bbd/bbd.sock"
+        robot = "/etc/bbd/robots/so101.toml"
+        [access]
+        operators = ["alice", "@robotics"]
+    """
+
+    socket: str = "/run/bbd/bbd.sock"
+    socket_group: str = "bbd"
+    robot: str | None = None
+    result_ttl: float = 300.0
+    max_frame: int = 1 << 20
+    max_in_flight: int = 64
+    subscriber_queue: int = 256
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
+    state_dir: str = "/var/lib/bbd"
+    access: AccessConfig = msgspec.field(default_factory=AccessConfig)
+
+
+def load_daemon_config_text(text: str, file: str = "<string>") -> DaemonConfig:
+    """Decode the daemon TOML text; `ConfigError` on any problem."""
+    cfg = convert(_parse_toml(text, file), DaemonConfig, "", file)
+    for key, value, low in (("result_ttl", cfg.result_ttl, 0.0),
+                            ("max_frame", cfg.max_frame, 16),
+                            ("max_in_flight", cfg.max_in_flight, 1),
+                            ("subscriber_queue", cfg.subscriber_queue, 1)):
+        if value < low:
+            raise ConfigError(file, key, f"expected at least {low}, got {value}")
+    for key in ("operators", "observers"):
+        for i, who in enumerate(getattr(cfg.access, key)):
+            if not who or who == "@":
+                raise ConfigError(file, f"access.{key}[{i}]", "expected a user name or @group")
+    return cfg
+
+
+def load_daemon_config(path: str | Path) -> DaemonConfig:
+    """Load the daemon TOML; a relative `robot` path is taken from the file's folder.
+
+    Example::
+
+        cfg = load_daemon_config("/etc/bbd/bbd.toml"); cfg.socket
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(str(p), "", f"cannot read: {e.strerror or e}") from None
+    cfg = load_daemon_config_text(text, str(p))
+    if cfg.robot is not None and not Path(cfg.robot).is_absolute():
+        cfg = msgspec.structs.replace(cfg, robot=str(p.resolve().parent / cfg.robot))
+    return cfg
+
+
+__all__ = [
+    "UNITS",
+    "AccessConfig",
+    "ActuatorConfig",
+    "BusConfig",
+    "DaemonConfig",
+    "Dimension",
+    "SimulationConfig",
+    "convert",
+    "load_daemon_config",
+    "load_daemon_config_text",
+    "load_robot",
+    "load_robot_text",
+    "parse_quantity",
+]

@@ -12,10 +12,16 @@ Example::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
+from pathlib import Path
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from bbd.config import ActuatorConfig, BusConfig, SimulationConfig
 
 
-class JointType(str, Enum):
+class JointType(StrEnum):
     REVOLUTE = "revolute"
     CONTINUOUS = "continuous"
     PRISMATIC = "prismatic"
@@ -36,7 +42,7 @@ class Inertial:
     inertia: tuple[float, float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 0.0, 0.0, 0.0)
 
 
-class GeometryKind(str, Enum):
+class GeometryKind(StrEnum):
     BOX = "box"
     CYLINDER = "cylinder"
     SPHERE = "sphere"
@@ -85,6 +91,8 @@ class Joint:
     limit: Limits = Limits()
     damping: float = 0.0
     friction: float = 0.0
+    #: rest position used by the Home command (rad or m)
+    home: float = 0.0
 
     @property
     def movable(self) -> bool:
@@ -119,3 +127,109 @@ class Topology:
 
     def movable_joints(self) -> list[Joint]:
         return [j for j in self.tree_order() if j.movable]
+
+
+# ---- the resolved robot: states, categories, commands -------------------------------------
+
+#: operational states every robot has
+DISARMED = "disarmed"
+IDLE = "idle"
+#: names a robot file may not use for a custom state: safety states and the
+#: reported pseudo-state of a busy idle robot
+RESERVED_STATES = frozenset({"armed", "disarming", "error", "executing"})
+DEFAULT_CATEGORY = "default"
+
+
+class ArgType(StrEnum):
+    """Type of a command argument (``commands.<name>.arguments.<arg>.type``)."""
+
+    FLOAT = "float"
+    INT = "int"
+    BOOL = "bool"
+    STR = "str"
+    LIST = "list"
+    MAP = "map"
+
+
+@dataclass(frozen=True)
+class ArgumentSpec:
+    """One declared argument of a command.
+
+    Example::
+
+        ArgumentSpec("seconds", ArgType.FLOAT, required=True, doc="how long")
+    """
+
+    name: str
+    type: ArgType
+    required: bool = False
+    default: Any = None
+    doc: str = ""
+    choices: tuple[Any, ...] | None = None
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """A command as the runtime runs it: handler imported, ``*`` expanded.
+
+    `handler` is a `bbd.command.Command` subclass or an ``async def
+    handler(goal, ctx)``; `handler_ref` is the ``"module:attr"`` it came from.
+    """
+
+    name: str
+    handler: Any
+    handler_ref: str = ""
+    options: dict[str, Any] = field(default_factory=dict)
+    category: str = DEFAULT_CATEGORY
+    allowed_states: tuple[str, ...] = (IDLE,)
+    cancel: tuple[str, ...] = ()
+    timeout: float | None = None
+    arguments: dict[str, ArgumentSpec] = field(default_factory=dict)
+    doc: str = ""
+
+
+@dataclass
+class Robot:
+    """A validated robot file: everything the runtime and the hardware need.
+
+    Example::
+
+        robot = bbd.config.load_robot("etc/robots/so101.toml")
+        robot.commands["move_to"].category     # "motion"
+        robot.topology.joints["shoulder_pan"].limit.upper
+    """
+
+    name: str
+    topology: Topology = field(default_factory=Topology)
+    #: state name -> doc; always has "disarmed" and "idle"
+    states: dict[str, str] = field(default_factory=lambda: {DISARMED: "", IDLE: ""})
+    #: the operational state after arming
+    initial_state: str = IDLE
+    #: category -> concurrency limit; always has "default"
+    categories: dict[str, int] = field(default_factory=lambda: {DEFAULT_CATEGORY: 1})
+    commands: dict[str, CommandSpec] = field(default_factory=dict)
+    buses: dict[str, BusConfig] = field(default_factory=dict)
+    actuators: dict[str, ActuatorConfig] = field(default_factory=dict)
+    simulation: SimulationConfig | None = None
+    source: Path | None = None
+    #: placeholder: the parameters issue defines what goes here
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def joints(self) -> dict[str, Joint]:
+        """Shortcut for ``topology.joints`` (handlers read ``ctx.robot.joints``)."""
+        return self.topology.joints
+
+    @property
+    def links(self) -> dict[str, Link]:
+        return self.topology.links
+
+    def resolve_path(self, relative: str) -> Path:
+        """A path from the robot file (mesh, mjcf), relative to the file's folder."""
+        p = Path(relative)
+        if p.is_absolute() or self.source is None:
+            return p
+        return self.source.parent / p
+
+
+EMPTY_MAPPING: MappingProxyType[str, Any] = MappingProxyType({})

@@ -1,0 +1,464 @@
+"""The runtime: the robot's state machine, categories, execute/cancel/await.
+
+It decides whether a command may start (DESIGN.md "Execute order"), keeps the
+operational and safety state, stores outcomes for `result_ttl` seconds, and
+publishes every change. All timing comes from the event loop's clock
+(`loop.time()`), so a fake-time loop (`bbd.testing`) drives it
+deterministically; `time.time()` is used only for wire timestamps.
+
+Example::
+
+    runtime = Runtime(load_robot("robot.toml"), actuation=hardware)
+    await runtime.start()
+    exec_id = await runtime.execute("arm", {})
+    outcome = await runtime.wait(exec_id, timeout=5.0)
+    runtime.state().state                      # "idle"
+    await runtime.shutdown()
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import secrets
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import msgspec
+
+from bbd.command import (
+    Actuation,
+    Command,
+    Execution,
+    JointSample,
+    Outcome,
+    is_command_class,
+    validate_arguments,
+)
+from bbd.errors import BbdError, ErrorKind
+from bbd.messages import CommandEvent, CommandStatus, JointState, Transition
+from bbd.pubsub import Message, PubSub
+from bbd.robot import DISARMED, IDLE, Robot
+from bbd.safety import Safety, SafetyState
+
+log = logging.getLogger("bbd.runtime")
+
+EXECUTING = "executing"
+
+
+# ---- wire shapes (PROTOCOL.md "state" and "commands") ----------------------------------------
+
+
+class ExecutingInfo(msgspec.Struct, frozen=True, kw_only=True):
+    id: str
+    command: str
+    category: str
+    started_at: float  # unix seconds
+
+
+class StateSnapshot(msgspec.Struct, frozen=True, kw_only=True):
+    """PROTOCOL.md "state"; `categories` maps name -> (running, limit)."""
+
+    state: str
+    operational_state: str
+    safety: str
+    executing: list[ExecutingInfo]
+    categories: dict[str, tuple[int, int]]
+
+
+class ArgumentInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
+    type: str
+    required: bool
+    default: Any
+    doc: str
+    choices: list[Any] | None = None
+
+
+class CommandInfo(msgspec.Struct, frozen=True, kw_only=True):
+    """One entry of PROTOCOL.md "commands"."""
+
+    name: str
+    doc: str
+    category: str
+    allowed_states: list[str]
+    cancel: list[str]
+    timeout: float | None
+    arguments: dict[str, ArgumentInfo]
+
+
+class _Record:
+    """A finished execution kept for `result_ttl`."""
+
+    __slots__ = ("expiry", "outcome")
+
+    def __init__(self, outcome: Outcome, expiry: asyncio.TimerHandle | None) -> None:
+        self.outcome = outcome
+        self.expiry = expiry
+
+
+class Runtime:
+    """See the module doc; the method list is docs/internals.md "The runtime API".
+
+    `cancel_grace` is how long a cancelled handler gets to end before it is
+    abandoned (its slot released). `seen_ids` bounds how many expired
+    execution ids are remembered (so `cancel` of an old id is not an error).
+    """
+
+    def __init__(self, robot: Robot, actuation: Actuation | None = None,
+                 result_ttl: float = 300.0, *, pubsub: PubSub | None = None,
+                 safety: Safety | None = None, cancel_grace: float = 1.0,
+                 seen_ids: int = 10_000) -> None:
+        self.robot = robot
+        self.actuation = actuation
+        self.result_ttl = result_ttl
+        self.cancel_grace = cancel_grace
+        self.pubsub = pubsub if pubsub is not None else PubSub()
+        self.safety = safety if safety is not None else Safety(self.pubsub)
+        if self.safety.pubsub is None:
+            self.safety.pubsub = self.pubsub
+        self.operational_state = DISARMED
+        self._running: dict[str, Execution] = {}
+        self._by_category: dict[str, dict[str, Execution]] = {c: {} for c in robot.categories}
+        self._done: dict[str, _Record] = {}
+        self._waiters: dict[str, asyncio.Future[Outcome]] = {}
+        self._expired: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._seen_limit = seen_ids
+        self._sensor_cache: dict[str, JointSample] = {}
+        self._sensor_sub: Any = None
+        self._started = False
+        self._closing = False
+        self._counts: collections.Counter[str] = collections.Counter()
+        self._refusals: collections.Counter[str] = collections.Counter()
+        self._abandoned = 0
+        self._transitions = 0
+
+    # ---- lifecycle
+
+    async def start(self) -> None:
+        """Begin: listen to safety and sensors, publish the initial state."""
+        if self._started:
+            return
+        self._started = True
+        self.safety.add_listener(self._on_safety)
+        self._sensor_sub = self.pubsub.subscribe_callback(["sensor"], self._on_sensor,
+                                                          types=[JointState])
+        self.pubsub.publish(["state_machine"],
+                            Transition(from_="", to=self.operational_state, kind="operational"))
+
+    async def shutdown(self) -> None:
+        """Cancel every command, wait for them (bounded by the grace), disarm.
+        `execute` answers `unavailable` from now on."""
+        if self._closing:
+            return
+        self._closing = True
+        execs = list(self._running.values())
+        for ex in execs:
+            ex.stop("cancelled", "cancelled: the daemon is shutting down")
+        await self._settle(execs)
+        await self.safety.disarm("shutdown")
+        self.safety.remove_listener(self._on_safety)
+        if self._sensor_sub is not None:
+            self._sensor_sub.close()
+        for rec in self._done.values():
+            if rec.expiry is not None:
+                rec.expiry.cancel()
+
+    # ---- execute
+
+    def _refuse(self, err: BbdError) -> BbdError:
+        self._refusals[err.kind_name] += 1
+        return err
+
+    def _check_states(self, spec: Any) -> None:
+        s = self.safety.state
+        if s is SafetyState.ERROR:
+            raise self._refuse(BbdError(ErrorKind.SAFETY_ERROR, f"{spec.name}: safety is in "
+                                        "error; force_disarm first", safety=s.value,
+                                        reason=self.safety.reason))
+        if s is SafetyState.DISARMING:
+            raise self._refuse(BbdError(ErrorKind.DISARMING, f"{spec.name}: the robot is "
+                                        "disarming", safety=s.value))
+        if self.operational_state not in spec.allowed_states:
+            raise self._refuse(BbdError(
+                ErrorKind.NOT_ALLOWED, f"{spec.name} is not allowed in state "
+                f"{self.operational_state}; allowed: {', '.join(spec.allowed_states)}",
+                current_state=self.operational_state, allowed_states=list(spec.allowed_states)))
+
+    async def execute(self, name: str, args: Mapping[str, Any] | None = None) -> str:
+        """Start command `name`; returns its execution id at once.
+
+        Checks, in order, each with its own error kind: command exists
+        (`unknown_command`), arguments (`invalid_argument`), safety
+        (`safety_error`, `disarming`), operational state (`not_allowed`); then
+        cancels the commands in its `cancel` categories (waiting at most the
+        grace for them to end) and checks its own category's capacity
+        (`category_full`).
+        """
+        if not self._started or self._closing:
+            raise self._refuse(BbdError(ErrorKind.UNAVAILABLE, "the runtime is not running"
+                                        if not self._started else "the daemon is shutting down"))
+        spec = self.robot.commands.get(name)
+        if spec is None:
+            raise self._refuse(BbdError(ErrorKind.UNKNOWN_COMMAND, f"unknown command {name!r}",
+                                        command=name, known=list(self.robot.commands)))
+        try:
+            goal = validate_arguments(spec, args)
+            if is_command_class(spec.handler):
+                handler: type[Command] = spec.handler
+                handler.validate(goal, self.robot)
+        except BbdError as e:
+            raise self._refuse(e) from None
+        self._check_states(spec)
+        victims = [ex for cat in spec.cancel for ex in self._by_category[cat].values()]
+        if victims:
+            for ex in victims:
+                ex.stop("cancelled", f"cancelled by {name}", {"by": name})
+            await self._settle(victims)
+            # the world may have moved while we waited
+            if self._closing:
+                raise self._refuse(BbdError(ErrorKind.UNAVAILABLE,
+                                            "the daemon is shutting down"))
+            self._check_states(spec)
+        running = self._by_category[spec.category]
+        limit = self.robot.categories[spec.category]
+        if len(running) >= limit:
+            raise self._refuse(BbdError(
+                ErrorKind.CATEGORY_FULL, f"category {spec.category} is full "
+                f"({len(running)}/{limit})", category=spec.category, limit=limit,
+                running=list(running)))
+        exec_id = self._new_id()
+        ex = Execution(exec_id, spec, goal, self)
+        self._running[exec_id] = ex
+        running[exec_id] = ex
+        self._waiters[exec_id] = asyncio.get_running_loop().create_future()
+        self._counts["started"] += 1
+        self.pubsub.publish(["command", name, exec_id],
+                            CommandEvent(status=CommandStatus.STARTED,
+                                         data={"args": goal, "category": spec.category}))
+        ex.start()
+        return exec_id
+
+    async def _settle(self, execs: list[Execution]) -> None:
+        """Wait until `execs` have ended; the grace timer guarantees it."""
+        pending = [self._waiters[ex.id] for ex in execs if not ex.finished
+                   and ex.id in self._waiters]
+        if pending:
+            await asyncio.wait([asyncio.shield(f) for f in pending])
+
+    def _new_id(self) -> str:
+        while True:
+            candidate = secrets.token_hex(4)
+            if (candidate not in self._running and candidate not in self._done
+                    and candidate not in self._expired):
+                return candidate
+
+    # ---- the end of an execution (called by the Execution, exactly once)
+
+    def _finished(self, ex: Execution, outcome: Outcome) -> None:
+        # bookkeeping first: an awaiter released below must see its effects
+        self._running.pop(ex.id, None)
+        self._by_category[ex.category].pop(ex.id, None)
+        if ex.abandoned:
+            self._abandoned += 1
+        if outcome.ok and outcome.next_state is not None:
+            self._apply_next_state(ex, outcome.next_state)
+        self._counts[outcome.kind] += 1
+        self.pubsub.publish(["command", ex.command, ex.id], ex.event_for(outcome))
+        loop = asyncio.get_running_loop()
+        expiry = loop.call_later(self.result_ttl, self._expire, ex.id) \
+            if self.result_ttl >= 0 else None
+        self._done[ex.id] = _Record(outcome, expiry)
+        fut = self._waiters.pop(ex.id, None)
+        if fut is not None and not fut.done():
+            fut.set_result(outcome)
+        log.info("%s %s: %s", ex.command, ex.id, outcome.kind)
+
+    def _apply_next_state(self, ex: Execution, state: str) -> None:
+        if state == DISARMED:
+            self._set_operational(DISARMED, by=ex.command)
+        elif self.safety.state is SafetyState.ARMED:
+            self._set_operational(state, by=ex.command)
+        else:
+            log.warning("%s %s: next_state %s ignored: the robot is %s", ex.command, ex.id,
+                        state, self.safety.state.value)
+
+    def _expire(self, exec_id: str) -> None:
+        self._done.pop(exec_id, None)
+        self._expired[exec_id] = None
+        while len(self._expired) > self._seen_limit:
+            self._expired.popitem(last=False)
+
+    # ---- state
+
+    def _set_operational(self, state: str, by: str = "") -> None:
+        old = self.operational_state
+        if old == state:
+            return
+        self.operational_state = state
+        self._transitions += 1
+        log.info("state: %s -> %s%s", old, state, f" ({by})" if by else "")
+        self.pubsub.publish(["state_machine"], Transition(from_=old, to=state,
+                                                          kind="operational"))
+
+    async def _transition_from(self, ex: Execution, state: str) -> None:
+        if state not in self.robot.states:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"unknown state {state!r}",
+                           argument="state", reason="unknown state",
+                           states=list(self.robot.states))
+        if state == DISARMED:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, "only a disarm reaches 'disarmed'",
+                           argument="state", reason="disarmed is a safety state")
+        if self.safety.state is not SafetyState.ARMED:
+            raise BbdError(ErrorKind.NOT_ALLOWED, f"cannot change state while "
+                           f"{self.safety.state.value}", current_state=self.operational_state,
+                           safety=self.safety.state.value)
+        self._set_operational(state, by=ex.command)
+
+    def _on_safety(self, old: SafetyState, new: SafetyState) -> None:
+        if new is SafetyState.ARMED:
+            return
+        self._set_operational(DISARMED, by=f"safety {new.value}")
+        for ex in list(self._running.values()):
+            ex.safety_changed(new)
+
+    def _on_sensor(self, msg: Message) -> None:
+        p = msg.payload
+        for i, name in enumerate(p.names):
+            try:
+                self._sensor_cache[name] = JointSample(
+                    position=p.positions[i],
+                    velocity=p.velocities[i] if i < len(p.velocities) else 0.0,
+                    effort=p.efforts[i] if i < len(p.efforts) else 0.0, ts=msg.ts)
+            except IndexError:
+                continue
+
+    def reported_state(self) -> str:
+        """PROTOCOL.md: the safety state unless armed; armed: the operational
+        state, with a busy ``idle`` reading ``executing``."""
+        if self.safety.state is not SafetyState.ARMED:
+            return self.safety.state.value
+        if self.operational_state == IDLE and self._running:
+            return EXECUTING
+        return self.operational_state
+
+    def state(self) -> StateSnapshot:
+        """PROTOCOL.md "state"."""
+        return StateSnapshot(
+            state=self.reported_state(),
+            operational_state=self.operational_state,
+            safety=self.safety.state.value,
+            executing=[ExecutingInfo(id=ex.id, command=ex.command, category=ex.category,
+                                     started_at=ex.started_at)
+                       for ex in self._running.values()],
+            categories={c: (len(self._by_category[c]), limit)
+                        for c, limit in self.robot.categories.items()})
+
+    def commands(self) -> list[CommandInfo]:
+        """PROTOCOL.md "commands"."""
+        out = []
+        for spec in self.robot.commands.values():
+            out.append(CommandInfo(
+                name=spec.name, doc=spec.doc, category=spec.category,
+                allowed_states=list(spec.allowed_states), cancel=list(spec.cancel),
+                timeout=spec.timeout,
+                arguments={a.name: ArgumentInfo(
+                    type=a.type.value, required=a.required, default=a.default, doc=a.doc,
+                    choices=list(a.choices) if a.choices is not None else None)
+                    for a in spec.arguments.values()}))
+        return out
+
+    def joints(self) -> dict[str, JointSample]:
+        """Latest joint states: from the Actuation when there is one, else from
+        the JointState messages seen on ``["sensor"]``."""
+        if self.actuation is not None:
+            return dict(self.actuation.joint_states())
+        return dict(self._sensor_cache)
+
+    # ---- outcomes
+
+    def _known(self, exec_id: str) -> bool:
+        return exec_id in self._running or exec_id in self._done
+
+    def poll(self, exec_id: str) -> Outcome | None:
+        """The Outcome, or None while running; `unknown_execution` otherwise."""
+        rec = self._done.get(exec_id)
+        if rec is not None:
+            return rec.outcome
+        if exec_id in self._running:
+            return None
+        raise BbdError(ErrorKind.UNKNOWN_EXECUTION, f"unknown execution {exec_id!r}",
+                       id=exec_id)
+
+    async def wait(self, exec_id: str, timeout: float | None = None) -> Outcome:
+        """Await the Outcome. A `timeout` (seconds) raises BbdError(timeout)
+        and leaves the command running."""
+        done = self.poll(exec_id)
+        if done is not None:
+            return done
+        fut = self._waiters[exec_id]
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout)
+        except TimeoutError:
+            raise BbdError(ErrorKind.TIMEOUT, f"{exec_id} still running after {timeout:g} s",
+                           id=exec_id) from None
+
+    def cancel(self, exec_id: str | None = None, category: str | None = None,
+               all: bool = False) -> list[str]:
+        """Ask running executions to end with ``cancelled``; returns the ids
+        asked. A finished (or expired) id returns []; an id never seen is
+        `unknown_execution`."""
+        if all:
+            targets = list(self._running.values())
+        elif exec_id is not None:
+            ex = self._running.get(exec_id)
+            if ex is None:
+                if exec_id in self._done or exec_id in self._expired:
+                    return []
+                raise BbdError(ErrorKind.UNKNOWN_EXECUTION, f"unknown execution {exec_id!r}",
+                               id=exec_id)
+            targets = [ex]
+        elif category is not None:
+            if category not in self._by_category:
+                raise BbdError(ErrorKind.INVALID_ARGUMENT, f"unknown category {category!r}",
+                               argument="category", reason="unknown category",
+                               categories=list(self._by_category))
+            targets = list(self._by_category[category].values())
+        else:
+            raise BbdError(ErrorKind.INVALID_PARAMS, "cancel needs an id, a category or all")
+        return [ex.id for ex in targets if ex.stop("cancelled", "cancelled by request")]
+
+    # ---- safety entry points
+
+    async def estop(self, reason: str = "") -> str:
+        """The direct e-stop: cancel every command (outcome ``cancelled``) and
+        disarm without going through a command. Returns the safety state."""
+        why = reason or "emergency stop"
+        for ex in list(self._running.values()):
+            ex.stop("cancelled", f"cancelled: {why}", {"by": "safety.disarm"})
+        state = await self.safety.disarm(why)
+        return state.value
+
+    async def force_disarm(self) -> str:
+        """Acknowledge ``error`` (BbdError not_allowed otherwise)."""
+        return (await self.safety.force_disarm()).value
+
+    # ---- stats
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for `stats`: executions by outcome kind, refusals by kind,
+        running, retained outcomes, abandoned handlers, transitions, pubsub
+        and safety."""
+        return {
+            "executions": dict(self._counts),
+            "refused": dict(self._refusals),
+            "running": len(self._running),
+            "retained_outcomes": len(self._done),
+            "abandoned": self._abandoned,
+            "transitions": self._transitions,
+            "state": self.reported_state(),
+            "pubsub": self.pubsub.stats(),
+            "safety": self.safety.stats(),
+            "unix_time": time.time(),
+        }
