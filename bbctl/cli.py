@@ -1,0 +1,735 @@
+"""`bbctl`: the command line of bbd.
+
+Every verb takes ``--json`` (one JSON document on stdout; NDJSON for live
+views). Human output is aligned tables; live views redraw in place on a
+terminal and print one line per update when piped.
+
+Exit codes::
+
+    0  ok
+    1  the command ran and failed (its Outcome has ok: false)
+    2  usage (bad flags, unparsable argument values)
+    3  refused by the daemon (not_allowed, forbidden, invalid_argument, ...)
+    4  cannot connect (daemon not running, wrong socket, no permission)
+    5  timeout (the command keeps running; its id is printed)
+
+Example::
+
+    bbctl status
+    bbctl run move_to positions.shoulder_pan=30deg --timeout 5
+    bbctl --json state | jq .safety
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from enum import IntEnum
+from typing import TYPE_CHECKING, Any
+
+import msgspec
+
+from bbctl.base import ClientError, CommandFailed, ConnectError, ConnectionLost, RpcError
+
+if TYPE_CHECKING:
+    from bbctl.sync import SyncClient
+    from bbd.rpc.schema import CommandInfo, Event, Outcome
+
+
+class Exit(IntEnum):
+    OK = 0
+    FAILED = 1
+    USAGE = 2
+    REFUSED = 3
+    CONNECT = 4
+    TIMEOUT = 5
+
+
+EXIT_HELP = """exit codes:
+  0  ok
+  1  the command ran and failed (Outcome ok: false)
+  2  usage: bad flags or argument values
+  3  refused by the daemon (not_allowed, forbidden, invalid_argument, busy, ...)
+  4  cannot connect to bbd (not running, wrong --socket/BBD_SOCKET, permission)
+  5  timeout (the command keeps running; its id is printed)
+
+environment:
+  BBD_SOCKET  socket path (default /run/bbd/bbd.sock)
+"""
+
+
+class UsageError(Exception):
+    """A value on the command line that cannot be used (exit 2)."""
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _json(obj: Any, pretty: bool = False) -> str:
+    data = msgspec.json.encode(obj)
+    if pretty:
+        data = msgspec.json.format(data, indent=2)
+    return data.decode()
+
+
+def _plain(obj: Any) -> Any:
+    """Structs -> builtins (for printing)."""
+    return msgspec.to_builtins(obj)
+
+
+def _short(value: Any, width: int = 60) -> str:
+    text = value if isinstance(value, str) else _json(value)
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def table(rows: Sequence[Sequence[Any]], headers: Sequence[str] | None = None) -> str:
+    """Aligned columns; numbers right-aligned.
+
+    Example::
+
+        print(table([["j1", 0.5]], ["joint", "position"]))
+    """
+    cells = [[_cell(c) for c in r] for r in rows]
+    all_rows = ([list(headers)] if headers else []) + cells
+    if not all_rows:
+        return ""
+    n = max(len(r) for r in all_rows)
+    widths = [max((len(r[i]) for r in all_rows if i < len(r)), default=0) for i in range(n)]
+    numeric = [
+        all(_is_num(r[i]) for r in rows if i < len(r)) and bool(rows) for i in range(n)
+    ]
+    out = []
+    for k, r in enumerate(all_rows):
+        is_header = bool(headers) and k == 0
+        parts = []
+        for i, c in enumerate(r):
+            if numeric[i] and not is_header:
+                parts.append(c.rjust(widths[i]))
+            else:
+                parts.append(c.ljust(widths[i]))
+        out.append("  ".join(parts).rstrip())
+    return "\n".join(out)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if v != 0.0 and not 1e-3 <= abs(v) < 1e5:
+            return f"{v:.4g}"
+        return f"{v:.4f}"
+    if isinstance(v, list | tuple):
+        return ", ".join(_cell(x) for x in v) or "-"
+    if isinstance(v, dict):
+        return _short(v)
+    return str(v)
+
+
+def _when(ts: float) -> str:
+    return time.strftime("%H:%M:%S", time.localtime(ts)) + f".{int(ts * 1000) % 1000:03d}"
+
+
+class Live:
+    """Redraw a block in place on a terminal; plain lines when piped."""
+
+    def __init__(self, stream: Any = None) -> None:
+        self.stream = stream or sys.stdout
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._lines = 0
+
+    def show(self, text: str) -> None:
+        if self.tty:
+            if self._lines:
+                self.stream.write(f"\x1b[{self._lines}F\x1b[J")
+            self.stream.write(text + "\n")
+            self._lines = text.count("\n") + 1
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+# --------------------------------------------------------------------------- argument values
+
+_UNITS = {
+    "deg": math.pi / 180.0,
+    "°": math.pi / 180.0,
+    "rad": 1.0,
+    "mm": 1e-3,
+    "cm": 1e-2,
+    "m": 1.0,
+    "s": 1.0,
+    "ms": 1e-3,
+}
+
+
+def parse_float(text: str) -> float:
+    """A float, with an optional unit suffix converted to SI (``30deg``, ``45 mm``)."""
+    t = text.strip()
+    for unit in sorted(_UNITS, key=len, reverse=True):
+        if t.endswith(unit) and t[: -len(unit)].strip():
+            head = t[: -len(unit)].strip()
+            try:
+                return float(head) * _UNITS[unit]
+            except ValueError:
+                break
+    try:
+        return float(t)
+    except ValueError:
+        raise UsageError(f"{text!r} is not a number") from None
+
+
+_TRUE = {"true", "yes", "on", "1", "y"}
+_FALSE = {"false", "no", "off", "0", "n"}
+
+
+def parse_value(text: str, typ: str | None) -> Any:
+    """Parse a ``k=v`` value by the command's declared type.
+
+    Example::
+
+        parse_value("30deg", "float")     # 0.5235...
+        parse_value('{"j1": 0.1}', "map") # {'j1': 0.1}
+    """
+    if typ == "float":
+        return parse_float(text)
+    if typ == "int":
+        try:
+            return int(text, 0)
+        except ValueError:
+            raise UsageError(f"{text!r} is not an integer") from None
+    if typ == "bool":
+        low = text.strip().lower()
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise UsageError(f"{text!r} is not a boolean (true/false)")
+    if typ == "str":
+        return text
+    if typ in ("list", "map"):
+        try:
+            value = msgspec.json.decode(text)
+        except msgspec.DecodeError:
+            if typ == "list":
+                return [_guess(x) for x in text.split(",") if x]
+            raise UsageError(f"{text!r} is not a JSON object (or use NAME.KEY=VALUE)") from None
+        return value
+    return _guess(text)
+
+
+def _guess(text: str) -> Any:
+    """A value of an undeclared type: JSON if it parses, a number with a unit, else text."""
+    try:
+        return msgspec.json.decode(text)
+    except msgspec.DecodeError:
+        pass
+    try:
+        return parse_float(text)
+    except UsageError:
+        return text
+
+
+def parse_args_kv(pairs: Iterable[str], info: CommandInfo | None) -> dict[str, Any]:
+    """``k=v`` pairs into command arguments; ``name.key=v`` fills a map argument."""
+    declared = info.arguments if info is not None else {}
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise UsageError(f"argument {pair!r} is not NAME=VALUE")
+        name, dot, sub = key.partition(".")
+        spec = declared.get(name)
+        if dot:
+            if spec is not None and spec.type != "map":
+                raise UsageError(f"{name} is a {spec.type}, not a map: use {name}=VALUE")
+            target = out.setdefault(name, {})
+            if not isinstance(target, dict):
+                raise UsageError(f"{name} given both as a value and as a map")
+            target[sub] = _guess(value)
+        else:
+            out[name] = parse_value(value, spec.type if spec is not None else None)
+    return out
+
+
+# --------------------------------------------------------------------------- verbs
+
+
+class Ctx:
+    """What a verb gets: the parsed flags and a connected client."""
+
+    def __init__(self, ns: argparse.Namespace) -> None:
+        self.ns = ns
+        self.json: bool = bool(getattr(ns, "json", False))
+        self._client: SyncClient | None = None
+
+    @property
+    def client(self) -> SyncClient:
+        if self._client is None:
+            from bbctl.sync import SyncClient
+
+            self._client = SyncClient(self.ns.socket, client_name="bbctl")
+            self._client.connect()
+        return self._client
+
+    def out(self, human: str | Callable[[], str], data: Any) -> None:
+        if self.json:
+            print(_json(data))
+        else:
+            print(human() if callable(human) else human)
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+
+
+def cmd_status(c: Ctx) -> int:
+    st = c.client.state()
+    hello = c.client.hello_result
+
+    def human() -> str:
+        rows: list[list[Any]] = [
+            ["robot", hello.robot if hello else "?"],
+            ["state", st.state],
+            ["operational", st.operational_state],
+            ["safety", st.safety],
+            ["role", hello.role if hello else "?"],
+        ]
+        text = table(rows)
+        if st.categories:
+            text += "\n\n" + table(
+                [[n, f"{r}/{lim}"] for n, (r, lim) in sorted(st.categories.items())],
+                ["category", "running"],
+            )
+        if st.executing:
+            now = time.time()
+            text += "\n\n" + table(
+                [[e.id, e.command, e.category, f"{now - e.started_at:.1f}s"]
+                 for e in st.executing],
+                ["id", "command", "category", "running for"],
+            )
+        return text
+
+    c.out(human, st)
+    return Exit.OK
+
+
+def cmd_info(c: Ctx) -> int:
+    info = c.client.info()
+
+    def human() -> str:
+        return table([
+            ["robot", info.robot],
+            ["version", info.version],
+            ["simulation", info.simulation or "no (hardware or topology only)"],
+            ["pid", info.pid],
+            ["started", time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.started_at))],
+            ["states", ", ".join(info.states)],
+            ["categories", ", ".join(f"{k} ({v})" for k, v in info.categories.items())],
+        ])
+
+    c.out(human, info)
+    return Exit.OK
+
+
+def cmd_commands(c: Ctx) -> int:
+    cmds = c.client.commands()
+
+    def human() -> str:
+        rows = []
+        for cmd in cmds:
+            args = " ".join(
+                (f"{n}:{a.type}" if a.required else f"[{n}:{a.type}={_short(a.default, 12)}]")
+                for n, a in cmd.arguments.items()
+            )
+            rows.append([cmd.name, cmd.category, ",".join(cmd.allowed_states),
+                         "-" if cmd.timeout is None else f"{cmd.timeout:g}s", args or "-"])
+        return table(rows, ["command", "category", "allowed in", "timeout", "arguments"])
+
+    c.out(human, cmds)
+    return Exit.OK
+
+
+def _print_outcome(c: Ctx, out: Outcome) -> int:
+    if c.json:
+        print(_json(out))
+    elif out.ok:
+        value = "" if out.value is None else _json(out.value)
+        nxt = f" -> {out.next_state}" if out.next_state else ""
+        print(f"{out.command} {out.id}: ok{nxt}" + (f"\n{value}" if value else ""))
+    else:
+        err = out.error
+        kind = err.kind if err else "failed"
+        msg = err.message if err else ""
+        print(f"bbctl: {out.command} {out.id} failed: {kind}: {msg}", file=sys.stderr)
+    return Exit.OK if out.ok else Exit.FAILED
+
+
+def cmd_run(c: Ctx) -> int:
+    ns = c.ns
+    info: CommandInfo | None = None
+    if ns.args:
+        # values are parsed by the declared types, so ask the daemon for them
+        info = next((x for x in c.client.commands() if x.name == ns.command), None)
+    args = parse_args_kv(ns.args, info)
+    if ns.no_wait:
+        exec_id = c.client.execute(ns.command, args)
+        c.out(exec_id, {"id": exec_id})
+        return Exit.OK
+    return _print_outcome(c, c.client.execute_wait(ns.command, args, ns.timeout))
+
+
+def _run_named(c: Ctx, name: str) -> int:
+    return _print_outcome(c, c.client.execute_wait(name, {}, c.ns.timeout))
+
+
+def cmd_arm(c: Ctx) -> int:
+    return _run_named(c, "arm")
+
+
+def cmd_disarm(c: Ctx) -> int:
+    return _run_named(c, "disarm")
+
+
+def cmd_await(c: Ctx) -> int:
+    return _print_outcome(c, c.client.await_(c.ns.id, c.ns.timeout))
+
+
+def cmd_yield(c: Ctx) -> int:
+    out = c.client.yield_(c.ns.id, c.ns.timeout or 0.0)
+    if out is None:
+        c.out(f"{c.ns.id}: running", None)
+        return Exit.OK
+    return _print_outcome(c, out)
+
+
+def cmd_cancel(c: Ctx) -> int:
+    ns = c.ns
+    if sum((ns.id is not None, ns.category is not None, bool(ns.all))) != 1:
+        raise UsageError("cancel takes one of: ID, --category C, --all")
+    ids = c.client.cancel(ns.id, category=ns.category, all=ns.all)
+    c.out(lambda: "cancelled: " + (", ".join(ids) if ids else "nothing"), {"cancelled": ids})
+    return Exit.OK
+
+
+def cmd_estop(c: Ctx) -> int:
+    state = c.client.disarm(c.ns.reason or "bbctl estop")
+    c.out(f"safety: {state}", {"state": state})
+    return Exit.OK
+
+
+def cmd_force_disarm(c: Ctx) -> int:
+    state = c.client.force_disarm()
+    c.out(f"safety: {state}", {"state": state})
+    return Exit.OK
+
+
+def _joint_rows(joints: dict[str, Any]) -> list[list[Any]]:
+    rows = []
+    for name, j in joints.items():
+        rows.append([name, float(j["position"]), math.degrees(float(j["position"])),
+                     float(j.get("velocity", 0.0)), float(j.get("effort", 0.0))])
+    return rows
+
+
+_JOINT_HEADERS = ["joint", "position", "deg", "velocity", "effort"]
+
+
+def cmd_joints(c: Ctx) -> int:
+    joints = {k: _plain(v) for k, v in c.client.joints().items()}
+    if not c.ns.watch:
+        c.out(lambda: table(_joint_rows(joints), _JOINT_HEADERS) or "no joint readings",
+              joints)
+        return Exit.OK
+    live = Live()
+    sub = c.client.subscribe(["sensor"], types=["JointState"], max_rate=c.ns.rate)
+    if not c.json:
+        live.show(table(_joint_rows(joints), _JOINT_HEADERS) or "waiting for readings…")
+    for ev in sub:
+        p = ev.payload
+        for i, name in enumerate(p.get("names", [])):
+            joints[name] = {
+                "position": p["positions"][i],
+                "velocity": p["velocities"][i] if i < len(p.get("velocities", [])) else 0.0,
+                "effort": p["efforts"][i] if i < len(p.get("efforts", [])) else 0.0,
+                "ts": ev.ts,
+            }
+        if c.json:
+            print(_json({"ts": ev.ts, "joints": joints}), flush=True)
+        else:
+            live.show(table(_joint_rows(joints), _JOINT_HEADERS))
+    return Exit.OK
+
+
+def _topic(text: str) -> list[str]:
+    return [seg for seg in text.replace(".", "/").split("/") if seg]
+
+
+def cmd_watch(c: Ctx) -> int:
+    topics = [_topic(t) for t in c.ns.topics] or [[]]
+    subs = {}
+    for t in topics:
+        s = c.client.subscribe(t, types=c.ns.type or None, max_rate=c.ns.rate)
+        subs[s.id] = t
+    live = Live()
+    latest: dict[tuple[str, ...], Event] = {}
+    redraw = live.tty and not c.json and not c.ns.lines
+    for ev in _merged(c.client, list(subs)):
+        if c.json:
+            print(_json(ev), flush=True)
+        elif redraw:
+            latest[tuple(ev.topic)] = ev
+            live.show(table(
+                [["/".join(k), e.type, _when(e.ts), _short(e.payload, 70)]
+                 for k, e in sorted(latest.items())],
+                ["topic", "type", "time", "payload"],
+            ))
+        else:
+            drop = f" (+{ev.dropped} dropped)" if ev.dropped else ""
+            print(f"{_when(ev.ts)} {'/'.join(ev.topic)} {ev.type} {_json(ev.payload)}{drop}",
+                  flush=True)
+    return Exit.OK
+
+
+def _merged(client: SyncClient, subs: list[int]) -> Iterable[Event]:
+    """Events of several subscriptions of one client, in arrival order."""
+    while True:
+        for sid in subs:
+            q = client._events.get(sid)
+            while q:
+                yield q.popleft()
+        client._read_one(None)
+
+
+def cmd_params(c: Ctx) -> int:
+    ns = c.ns
+    if ns.action in (None, "list"):
+        params = c.client.params_list()
+        c.out(lambda: table([[n, p.value, p.type, p.min, p.max, p.doc]
+                             for n, p in sorted(params.items())],
+                            ["name", "value", "type", "min", "max", "doc"])
+              if params else "no parameters", params)
+        return Exit.OK
+    if ns.action == "get":
+        if not ns.name:
+            raise UsageError("params get NAME")
+        value = c.client.params_get(ns.name[0])
+        c.out(lambda: _cell(value), value)
+        return Exit.OK
+    if len(ns.name) != 2:
+        raise UsageError("params set NAME VALUE")
+    value = c.client.params_set(ns.name[0], _guess(ns.name[1]))
+    c.out(lambda: f"{ns.name[0]} = {_cell(value)}", {"value": value})
+    return Exit.OK
+
+
+def cmd_ping(c: Ctx) -> int:
+    client = c.client
+    n = max(1, c.ns.count)
+    times: list[float] = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        client.ping()
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        if not c.json and n <= 20:
+            print(f"pong {i + 1}: {dt * 1e6:.0f} µs")
+        if c.ns.interval and i + 1 < n:
+            time.sleep(c.ns.interval)
+    times.sort()
+    stats = {
+        "count": n,
+        "min_us": times[0] * 1e6,
+        "avg_us": sum(times) / n * 1e6,
+        "p50_us": times[n // 2] * 1e6,
+        "p99_us": times[min(n - 1, math.ceil(n * 0.99) - 1)] * 1e6,
+        "max_us": times[-1] * 1e6,
+    }
+    c.out(lambda: f"{n} pings to {client.path}: min/avg/p50/p99/max = "
+          + "/".join(f"{stats[k]:.0f}" for k in
+                     ("min_us", "avg_us", "p50_us", "p99_us", "max_us")) + " µs", stats)
+    return Exit.OK
+
+
+def _flatten(d: Any, prefix: str = "") -> list[list[Any]]:
+    rows: list[list[Any]] = []
+    if isinstance(d, dict):
+        if not d and prefix:
+            rows.append([prefix, "-"])
+        for k, v in d.items():
+            rows.extend(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    else:
+        rows.append([prefix, d])
+    return rows
+
+
+def cmd_stats(c: Ctx) -> int:
+    s = c.client.stats()
+    c.out(lambda: table(_flatten(s)), s)
+    return Exit.OK
+
+
+def cmd_bus(c: Ctx) -> int:
+    ns = c.ns
+    if ns.action == "list":
+        result = c.client.call("bus.list")
+        c.out(lambda: table(_flatten(result)), result)
+        return Exit.OK
+    if ns.action == "scan":
+        result = c.client.call("bus.scan", {"bus": ns.bus})
+    else:
+        if ns.id is None:
+            raise UsageError("bus ping BUS ID")
+        result = c.client.call("bus.ping", {"bus": ns.bus, "id": ns.id})
+    c.out(lambda: table(_flatten(result)) if isinstance(result, dict) else _cell(result),
+          result)
+    return Exit.OK
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="machine-readable output (JSON; NDJSON for live views)")
+    common.add_argument("--socket", metavar="PATH", default=argparse.SUPPRESS,
+                        help="daemon socket (default: $BBD_SOCKET or /run/bbd/bbd.sock)")
+
+    p = argparse.ArgumentParser(
+        prog="bbctl", description="Drive the bbd robot daemon.", parents=[common],
+        epilog=EXIT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="verb", metavar="VERB")
+    sub.required = True
+
+    def verb(name: str, fn: Callable[[Ctx], int], help: str) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help, description=help, parents=[common],
+                            epilog=EXIT_HELP,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+        sp.set_defaults(fn=fn)
+        return sp
+
+    verb("status", cmd_status, "robot state, safety, running commands")
+    verb("info", cmd_info, "daemon and robot information")
+    verb("commands", cmd_commands, "the robot's commands and their arguments")
+    sp = verb("run", cmd_run, "run a command: bbctl run CMD [NAME=VALUE ...]")
+    sp.add_argument("command")
+    sp.add_argument("args", nargs="*", metavar="NAME=VALUE",
+                    help="arguments, parsed by their declared types (30deg, true, JSON "
+                    "for maps; NAME.KEY=VALUE fills a map)")
+    sp.add_argument("--no-wait", action="store_true", help="print the execution id and return")
+    sp.add_argument("--timeout", type=float, metavar="S",
+                    help="stop waiting after S seconds (exit 5; the command keeps running)")
+    for name, fn, doc in (("arm", cmd_arm, "run the robot's `arm` command"),
+                          ("disarm", cmd_disarm, "run the robot's `disarm` command")):
+        sp = verb(name, fn, doc)
+        sp.add_argument("--timeout", type=float, metavar="S")
+    sp = verb("await", cmd_await, "wait for an execution's outcome")
+    sp.add_argument("id")
+    sp.add_argument("--timeout", type=float, metavar="S")
+    sp = verb("yield", cmd_yield, "the outcome if finished, else `running`")
+    sp.add_argument("id")
+    sp.add_argument("--timeout", type=float, metavar="S", default=0.0)
+    sp = verb("cancel", cmd_cancel, "cancel an execution, a category or everything")
+    sp.add_argument("id", nargs="?")
+    sp.add_argument("--category", metavar="C")
+    sp.add_argument("--all", action="store_true")
+    sp = verb("estop", cmd_estop, "emergency stop: cancel everything and disarm "
+              "(safety.disarm, not a command)")
+    sp.add_argument("reason", nargs="?")
+    verb("force-disarm", cmd_force_disarm, "acknowledge the safety `error` state")
+    sp = verb("joints", cmd_joints, "joint positions (rad and deg), velocities, efforts")
+    sp.add_argument("--watch", action="store_true", help="keep updating")
+    sp.add_argument("--rate", type=float, default=10.0, metavar="HZ",
+                    help="update rate with --watch (default 10)")
+    sp = verb("watch", cmd_watch, "print published messages: bbctl watch [TOPIC ...]")
+    sp.add_argument("topics", nargs="*", metavar="TOPIC",
+                    help="paths like state_machine or command/move_to (default: everything)")
+    sp.add_argument("--rate", type=float, metavar="HZ", help="at most HZ events per topic")
+    sp.add_argument("--type", action="append", metavar="T", help="only payloads of type T")
+    sp.add_argument("--lines", action="store_true",
+                    help="one line per event even on a terminal")
+    sp = verb("params", cmd_params, "list, get or set parameters")
+    sp.add_argument("action", nargs="?", choices=["list", "get", "set"])
+    sp.add_argument("name", nargs="*", metavar="NAME [VALUE]")
+    sp = verb("ping", cmd_ping, "round trips to the daemon, with statistics")
+    sp.add_argument("-c", "--count", type=int, default=4, metavar="N")
+    sp.add_argument("-i", "--interval", type=float, default=0.0, metavar="S")
+    verb("stats", cmd_stats, "daemon counters")
+    sp = verb("bus", cmd_bus, "bus list | scan BUS | ping BUS ID (while disarmed)")
+    sp.add_argument("action", choices=["list", "scan", "ping"])
+    sp.add_argument("bus", nargs="?")
+    sp.add_argument("id", nargs="?", type=int)
+    return p
+
+
+def _error(c: Ctx | None, kind: str, message: str, data: dict[str, Any] | None = None) -> None:
+    if c is not None and c.json:
+        print(_json({"error": {"kind": kind, "message": message, "data": data or {}}}))
+    print(f"bbctl: {message}", file=sys.stderr)
+
+
+def refusal_message(e: RpcError, method_hint: str = "") -> str:
+    """One clear line for a refusal."""
+    if e.kind == "unknown_method":
+        m = e.data.get("method", method_hint)
+        return f"{m} is not available on this daemon (unknown method; no hardware?)"
+    if e.kind == "forbidden":
+        return f"{e.message} (ask to be added to the bbd group or [access] operators)"
+    if e.kind == "timeout" and "id" in e.data:
+        return f"{e.message}; still running as {e.data['id']} (bbctl await {e.data['id']})"
+    return e.message
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `bbctl` console script; returns the exit code."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    if not hasattr(ns, "json"):
+        ns.json = False
+    if not hasattr(ns, "socket"):
+        ns.socket = None
+    c = Ctx(ns)
+    try:
+        return int(ns.fn(c))
+    except UsageError as e:
+        _error(c, "usage", str(e))
+        return Exit.USAGE
+    except RpcError as e:
+        _error(c, e.kind, refusal_message(e), e.data)
+        return Exit.TIMEOUT if e.kind == "timeout" else Exit.REFUSED
+    except CommandFailed as e:
+        _error(c, e.kind, str(e), e.data)
+        return Exit.FAILED
+    except ConnectError as e:
+        _error(c, "connect", str(e))
+        return Exit.CONNECT
+    except ConnectionLost as e:
+        _error(c, "connection_lost", str(e))
+        return Exit.CONNECT
+    except ClientError as e:
+        _error(c, "client", str(e))
+        return Exit.FAILED
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        # `bbctl watch | head`: the reader left; not an error. Point stdout at
+        # /dev/null so the interpreter's final flush does not complain.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return Exit.OK
+    finally:
+        c.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m bbd``: the daemon (see `bbd.daemon`)."""
+
+import sys
+
+from bbd.daemon import main
+
+sys.exit(main())

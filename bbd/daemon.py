@@ -1,0 +1,674 @@
+"""`bbd`: the daemon process. startup -> run -> shutdown.
+
+Startup: parse flags, load the daemon config and the robot file (strict),
+refuse a live daemon on the socket path, build the runtime and (when the robot
+has buses, or with ``--sim``/``--emulate``) the hardware, start both, bind the
+socket (or take it from systemd), then ``READY=1``.
+
+Run: serve clients; feed systemd's watchdog only while the hardware is
+healthy; keep ``STATUS=`` current; SIGHUP reloads.
+
+Shutdown (SIGTERM, SIGINT): stop accepting, cancel every command, disarm, stop
+the hardware, close connections, remove the socket, exit 0. A second SIGINT
+exits at once (130).
+
+Example::
+
+    bbd --robot etc/robots/so101.toml --socket /tmp/bbd.sock --sim
+    bbd --check-config --config /etc/bbd/bbd.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import bbd
+from bbd.errors import BbdError, ConfigError
+from bbd.rpc.schema import DEFAULT_SOCKET
+
+if TYPE_CHECKING:
+    from bbd.config import DaemonConfig
+    from bbd.hardware import Hardware
+    from bbd.robot import Robot
+    from bbd.rpc.server import Server
+    from bbd.runtime import Runtime
+    from bbd.systemd import Notifier
+
+log = logging.getLogger("bbd")
+
+DEFAULT_CONFIG = "/etc/bbd/bbd.toml"
+CONFIG_ENV = "BBD_CONFIG"
+EXAMPLE_ROBOT = "robots/so101.toml"
+
+#: exit codes of `bbd`
+EXIT_OK = 0
+EXIT_FAILED = 1  # could not start (config, socket in use, hardware)
+EXIT_USAGE = 2
+EXIT_FORCED = 130  # second SIGINT
+
+
+# --------------------------------------------------------------------------- logging
+
+_PRIORITY = ((logging.CRITICAL, 2), (logging.ERROR, 3), (logging.WARNING, 4), (logging.INFO, 6))
+
+
+def syslog_priority(levelno: int) -> int:
+    """The syslog priority journald stores for a Python log level (WARNING -> 4)."""
+    for threshold, prio in _PRIORITY:
+        if levelno >= threshold:
+            return prio
+    return 7
+
+
+class OneLineFormatter(logging.Formatter):
+    """``<prio>logger: message``, one line per record, so journald keeps the
+    level of every event and a traceback stays one entry (its lines joined
+    with `` | ``).
+
+    Example::
+
+        handler.setFormatter(OneLineFormatter())
+        log.warning("bus arm degraded")      # "<4>bbd.hardware: bus arm degraded"
+    """
+
+    def __init__(self, timestamps: bool = False) -> None:
+        fmt = "%(asctime)s %(name)s: %(message)s" if timestamps else "%(name)s: %(message)s"
+        super().__init__(fmt)
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        return f"<{syslog_priority(record.levelno)}>" + " | ".join(
+            line for line in text.splitlines() if line.strip()
+        )
+
+
+def setup_logging(level: str = "info") -> logging.Handler:
+    """One stderr handler on the root logger with `OneLineFormatter`."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if getattr(h, "_bbd", False):
+            root.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)
+    handler._bbd = True  # type: ignore[attr-defined]
+    # journald timestamps each line itself; elsewhere the time helps
+    handler.setFormatter(OneLineFormatter(timestamps="JOURNAL_STREAM" not in os.environ
+                                          and sys.stderr.isatty()))
+    root.addHandler(handler)
+    set_log_level(level)
+    return handler
+
+
+def set_log_level(level: str) -> None:
+    value = logging.getLevelName(level.upper())
+    if not isinstance(value, int):
+        raise ValueError(f"unknown log level {level!r}; expected debug, info, warning, error")
+    logging.getLogger().setLevel(value)
+
+
+# --------------------------------------------------------------------------- options
+
+
+@dataclass
+class Options:
+    """What the command line asked for (None = from the config file)."""
+
+    config: str | None = None
+    robot: str | None = None
+    socket: str | None = None
+    log_level: str | None = None
+    sim: bool = False
+    sim_speed: float = 1.0
+    sim_lockstep: bool = False
+    emulate: bool = False
+    loop: str = "auto"
+    check_config: bool = False
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bbd",
+        description="Robot daemon: owns the servo buses, runs commands, serves bbctl "
+        "over a Unix socket (msgpack RPC).",
+        epilog="Signals: SIGTERM/SIGINT stop cleanly (disarm first); a second SIGINT "
+        "forces exit; SIGHUP reloads the config and robot file when disarmed. "
+        "Exit codes: 0 clean stop, 1 could not start, 2 usage, 130 forced.",
+    )
+    p.add_argument("--config", metavar="FILE",
+                   help=f"daemon config (default: ${CONFIG_ENV}, else {DEFAULT_CONFIG} if present)")
+    p.add_argument("--robot", metavar="FILE",
+                   help="robot file (default: the config's `robot`, else the example SO-101)")
+    p.add_argument("--socket", metavar="PATH",
+                   help=f"Unix socket to listen on (default: config, else {DEFAULT_SOCKET})")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
+                   help="default: config, else info")
+    p.add_argument("--sim", action="store_true", help="replace every bus by the MuJoCo simulation")
+    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
+                   help="simulation speed, times real time (default 1)")
+    p.add_argument("--sim-lockstep", action="store_true",
+                   help="advance the simulation only on the sim.step method")
+    p.add_argument("--emulate", action="store_true",
+                   help="run every serial bus against an emulated servo chain (pty)")
+    p.add_argument("--loop", choices=["auto", "uvloop", "asyncio"], default="auto",
+                   help="event loop (auto: uvloop when installed)")
+    p.add_argument("--check-config", action="store_true",
+                   help="load and validate the config and robot file, print a summary, exit")
+    p.add_argument("--version", action="version", version=f"bbd {bbd.__version__}")
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> Options:
+    ns = parser().parse_args(argv)
+    if ns.sim_speed <= 0:
+        parser().error("--sim-speed must be positive")
+    return Options(
+        config=ns.config,
+        robot=ns.robot,
+        socket=ns.socket,
+        log_level=ns.log_level,
+        sim=ns.sim or ns.sim_lockstep,
+        sim_speed=ns.sim_speed,
+        sim_lockstep=ns.sim_lockstep,
+        emulate=ns.emulate,
+        loop=ns.loop,
+        check_config=ns.check_config,
+    )
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+def config_path(opts: Options) -> str | None:
+    """--config, else $BBD_CONFIG, else /etc/bbd/bbd.toml when it exists."""
+    if opts.config:
+        return opts.config
+    env = os.environ.get(CONFIG_ENV)
+    if env:
+        return env
+    return DEFAULT_CONFIG if os.path.exists(DEFAULT_CONFIG) else None
+
+
+def example_robot() -> str | None:
+    """The example robot shipped in ``etc/``: the source tree (or editable
+    install) first, then ``<prefix>/share/bbd``, then ``/etc/bbd``."""
+    here = Path(bbd.__file__).resolve().parent.parent
+    for candidate in (
+        here / "etc" / EXAMPLE_ROBOT,
+        Path(sys.prefix) / "share" / "bbd" / EXAMPLE_ROBOT,
+        Path("/etc/bbd") / EXAMPLE_ROBOT,
+    ):
+        if candidate.is_file():
+            return str(candidate)
+    return None
+
+
+@dataclass
+class Loaded:
+    """A validated daemon config and robot, ready to run."""
+
+    config: DaemonConfig
+    config_file: str | None
+    robot: Robot
+    robot_file: str
+
+
+def load(opts: Options) -> Loaded:
+    """Load and validate; raises `ConfigError` naming the file and key."""
+    from bbd.config import DaemonConfig, load_daemon_config, load_robot
+
+    cfg_file = config_path(opts)
+    cfg = load_daemon_config(cfg_file) if cfg_file else DaemonConfig()
+    robot_file = opts.robot or cfg.robot or example_robot()
+    if not robot_file:
+        raise ConfigError("bbd", "robot", "no robot file: give --robot FILE or set `robot` "
+                          "in the daemon config")
+    if cfg_file and not os.path.isabs(robot_file) and not opts.robot:
+        # a relative `robot` in a config file is relative to that file
+        robot_file = str(Path(cfg_file).resolve().parent / robot_file)
+    robot = load_robot(robot_file)
+    return Loaded(cfg, cfg_file, robot, robot_file)
+
+
+def needs_hardware(robot: Robot, opts: Options) -> bool:
+    return bool(getattr(robot, "buses", None)) or opts.sim or opts.emulate
+
+
+def summary(loaded: Loaded) -> str:
+    r = loaded.robot
+    parts = [
+        f"robot {r.name} ({loaded.robot_file})",
+        f"{len(getattr(r, 'commands', {}) or {})} commands",
+        f"{len(getattr(r, 'buses', {}) or {})} buses",
+        f"{len(getattr(r, 'actuators', {}) or {})} actuators",
+    ]
+    cfg = f"config {loaded.config_file}" if loaded.config_file else "default config"
+    return f"{cfg}; " + ", ".join(parts)
+
+
+# --------------------------------------------------------------------------- the daemon
+
+
+class Daemon:
+    """One run of the daemon. `run()` returns the exit code.
+
+    Example::
+
+        code = asyncio.run(Daemon(parse_args(["--robot", "r.toml"])).run())
+    """
+
+    def __init__(self, opts: Options) -> None:
+        self.opts = opts
+        self.loaded: Loaded | None = None
+        self.runtime: Runtime | None = None
+        self.hardware: Hardware | None = None
+        self.server: Server | None = None
+        self.notifier: Notifier | None = None
+        self.socket_path: str | None = None
+        self.owns_socket = False
+        self.started_at = time.time()
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+        self._sigints = 0
+        self._reloading = False
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._status_sub: Any = None
+        self.loop_lag = _LagMeter()
+
+    # ---- entry
+    async def run(self) -> int:
+        try:
+            await self.startup()
+        except BbdError as e:
+            log.error("cannot start: %s", e.message)
+            await self.shutdown(started=False)
+            return EXIT_FAILED
+        except OSError as e:
+            log.error("cannot start: %s", e)
+            await self.shutdown(started=False)
+            return EXIT_FAILED
+        await self._stop.wait()
+        log.info("stopping (%s)", self._stop_reason)
+        await self.shutdown(started=True)
+        log.info("stopped")
+        return EXIT_OK
+
+    def request_stop(self, reason: str) -> None:
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            self._stop.set()
+
+    # ---- startup
+    async def startup(self) -> None:
+        from bbd.rpc.server import AccessPolicy, Limits, Server, check_socket_path
+
+        loop = asyncio.get_running_loop()
+        self._install_signals(loop)
+        self.notifier = _notifier()
+        loaded = self.loaded = await asyncio.to_thread(load, self.opts)
+        cfg = loaded.config
+        if self.opts.log_level is None and cfg.log_level:
+            set_log_level(cfg.log_level)
+        log.info("bbd %s (pid %d, %s loop): %s", bbd.__version__, os.getpid(),
+                 _loop_name(loop), summary(loaded))
+
+        activated = _listen_fds()
+        self.socket_path = self.opts.socket or cfg.socket or DEFAULT_SOCKET
+        if not activated:
+            # before touching hardware: a second daemon must not grab the buses
+            check_socket_path(self.socket_path)
+
+        self.runtime = await self._build_runtime(loaded.robot)
+        self.server = Server(
+            self.runtime,
+            access=AccessPolicy(
+                operators=list(cfg.access.operators),
+                observers=list(cfg.access.observers),
+                default_group=cfg.socket_group or "bbd",
+            ),
+            limits=Limits(
+                max_frame=cfg.max_frame,
+                max_in_flight=cfg.max_in_flight,
+                subscriber_queue=cfg.subscriber_queue,
+            ),
+            simulation=self._simulation_name(loaded.robot),
+            started_at=self.started_at,
+        )
+        self.server.stats_sources["loop"] = self.loop_lag.stats
+        await self._start_hardware(loaded.robot)
+        self._spawn(self.loop_lag.run())
+
+        if activated:
+            await self.server.start_socket(activated[0])
+            log.info("listening on the socket passed by systemd")
+        else:
+            await self.server.start_unix(self.socket_path, group=cfg.socket_group or None)
+            self.owns_socket = True
+            log.info("listening on %s", self.socket_path)
+
+        self._watch_status()
+        self.notifier.ready(self.status_text())
+        self._start_watchdog()
+        log.info("ready: %s", self.status_text())
+
+    async def _build_runtime(self, robot: Robot) -> Runtime:
+        from bbd.runtime import Runtime
+
+        assert self.loaded is not None
+        runtime = Runtime(robot, result_ttl=self.loaded.config.result_ttl)
+        await runtime.start()
+        return runtime
+
+    async def _start_hardware(self, robot: Robot) -> None:
+        assert self.runtime is not None and self.server is not None
+        if not needs_hardware(robot, self.opts):
+            log.info("no buses: running the topology only (no hardware)")
+            return
+        from bbd.hardware import SimOptions, build_hardware
+
+        sim = SimOptions(speed=self.opts.sim_speed, lockstep=self.opts.sim_lockstep) \
+            if self.opts.sim else None
+        hw = await build_hardware(self.runtime, robot, sim, self.opts.emulate)
+        _attach_actuation(self.runtime, hw)
+        await hw.start()
+        self.hardware = hw
+        hw.on_change = self._update_status
+        for name, (handler, role) in hw.rpc_methods().items():
+            self.server.add_method(name, handler, role)
+        self.server.stats_sources["hardware"] = hw.stats
+        log.info("hardware: %s", hw.summary())
+
+    async def _stop_hardware(self) -> None:
+        hw, self.hardware = self.hardware, None
+        if hw is None:
+            return
+        if self.server is not None:
+            for name in hw.rpc_methods():
+                self.server.remove_method(name)
+            self.server.stats_sources.pop("hardware", None)
+        try:
+            await hw.stop()
+        except Exception:
+            log.exception("stopping the hardware failed")
+
+    def _simulation_name(self, robot: Robot) -> str | None:
+        if self.opts.sim:
+            sim = getattr(robot, "simulation", None)
+            engine = getattr(sim, "engine", None) or "mujoco"
+            return f"{engine} lockstep" if self.opts.sim_lockstep else str(engine)
+        if self.opts.emulate:
+            return "emulated"
+        return None
+
+    # ---- signals
+    def _install_signals(self, loop: asyncio.AbstractEventLoop) -> None:
+        loop.add_signal_handler(signal.SIGTERM, self.request_stop, "SIGTERM")
+        loop.add_signal_handler(signal.SIGINT, self._on_sigint)
+        loop.add_signal_handler(signal.SIGHUP, self._on_sighup)
+
+    def _on_sigint(self) -> None:
+        self._sigints += 1
+        if self._sigints == 1:
+            self.request_stop("SIGINT")
+            return
+        log.critical("second SIGINT: exiting now without a clean shutdown")
+        if self.socket_path and self.owns_socket:
+            with contextlib.suppress(OSError):
+                os.unlink(self.socket_path)
+        os._exit(EXIT_FORCED)
+
+    def _on_sighup(self) -> None:
+        if self._reloading:
+            log.warning("SIGHUP: a reload is already running")
+            return
+        self._spawn(self.reload())
+
+    # ---- reload
+    async def reload(self) -> bool:
+        """Reload the daemon config and the robot file. Only when disarmed and
+        only if both validate; never arms; on any error the old ones stay."""
+        assert self.runtime is not None and self.server is not None and self.loaded is not None
+        self._reloading = True
+        notifier = self.notifier
+        if notifier is not None:
+            notifier.reloading()
+        try:
+            safety = _safety_state(self.runtime)
+            if safety != "disarmed":
+                log.warning("reload refused: the robot is %s (disarm first); keeping the "
+                            "current config", safety)
+                return False
+            try:
+                new = await asyncio.to_thread(load, self.opts)
+            except BbdError as e:
+                log.error("reload failed, keeping the current config: %s", e.message)
+                return False
+            if _safety_state(self.runtime) != "disarmed":
+                log.warning("reload refused: the robot was armed while loading")
+                return False
+            await self._apply(new)
+            log.info("reloaded: %s", summary(new))
+            return True
+        except Exception:
+            log.exception("reload failed, keeping the current config")
+            return False
+        finally:
+            self._reloading = False
+            if notifier is not None:
+                notifier.ready(self.status_text())
+
+    async def _apply(self, new: Loaded) -> None:
+        from bbd.rpc.server import AccessPolicy, Limits
+
+        assert self.server is not None and self.loaded is not None and self.runtime is not None
+        old = self.loaded
+        cfg = new.config
+        if self.opts.log_level is None and cfg.log_level:
+            set_log_level(cfg.log_level)
+        if (cfg.socket or DEFAULT_SOCKET) != (old.config.socket or DEFAULT_SOCKET) \
+                and not self.opts.socket:
+            log.warning("socket path changes take effect on restart only")
+        self.server.access = AccessPolicy(
+            operators=list(cfg.access.operators),
+            observers=list(cfg.access.observers),
+            default_group=cfg.socket_group or "bbd",
+        )
+        self.server.limits = Limits(
+            max_frame=cfg.max_frame,
+            max_in_flight=cfg.max_in_flight,
+            subscriber_queue=cfg.subscriber_queue,
+        )
+        runtime = await self._build_runtime(new.robot)
+        old_runtime = self.runtime
+        await self._stop_hardware()
+        self.runtime = runtime
+        self.loaded = new
+        self.server.simulation = self._simulation_name(new.robot)
+        self.server.set_runtime(runtime)
+        self._watch_status()
+        try:
+            await old_runtime.shutdown()
+        except Exception:
+            log.exception("shutting down the old runtime failed")
+        await self._start_hardware(new.robot)
+
+    # ---- status and watchdog
+    def status_text(self) -> str:
+        if self.runtime is None:
+            return "starting"
+        try:
+            snap = self.runtime.state()
+            text = f"{self.runtime.robot.name}: {snap.state}"
+        except Exception:
+            text = "running"
+        if self.hardware is not None:
+            text += f", {self.hardware.summary()}"
+        return text
+
+    def _update_status(self) -> None:
+        if self.notifier is not None:
+            self.notifier.status(self.status_text())
+
+    def _watch_status(self) -> None:
+        assert self.runtime is not None
+        if self._status_sub is not None:
+            with contextlib.suppress(Exception):
+                self._status_sub.close()
+        self._status_sub = self.runtime.pubsub.subscribe_callback(
+            ["state_machine"], lambda _msg: self._update_status()
+        )
+
+    def _start_watchdog(self) -> None:
+        notifier = self.notifier
+        if notifier is None or not notifier.watchdog_interval:
+            return
+        from bbd.systemd import feed_watchdog
+
+        self._spawn(feed_watchdog(notifier, self._healthy))
+
+    def _healthy(self) -> bool:
+        return self.hardware is None or self.hardware.healthy()
+
+    # ---- shutdown
+    async def shutdown(self, started: bool) -> None:
+        if self.notifier is not None:
+            self.notifier.stopping()
+        if self.server is not None:
+            self.server.stop_accepting()
+        if self.runtime is not None:
+            try:
+                await self.runtime.shutdown()  # cancels every command, disarms
+            except Exception:
+                log.exception("runtime shutdown failed")
+        await self._stop_hardware()
+        if self.server is not None:
+            await self.server.close(grace=1.0)
+        for t in list(self._tasks):
+            t.cancel()
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.notifier is not None:
+            self.notifier.close()
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+
+class _LagMeter:
+    """Event-loop lag: how late a 50 ms timer fires (a busy loop starves clients
+    and, through the GIL, the bus threads)."""
+
+    PERIOD = 0.05
+
+    def __init__(self) -> None:
+        self.samples = 0
+        self.max = 0.0
+        self.total = 0.0
+        self.last = 0.0
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(self.PERIOD)
+            lag = max(0.0, loop.time() - t0 - self.PERIOD)
+            self.samples += 1
+            self.total += lag
+            self.last = lag
+            self.max = max(self.max, lag)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "lag_last_ms": self.last * 1e3,
+            "lag_mean_ms": (self.total / self.samples * 1e3) if self.samples else 0.0,
+            "lag_max_ms": self.max * 1e3,
+            "samples": self.samples,
+        }
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _notifier() -> Notifier:
+    from bbd.systemd import Notifier
+
+    return Notifier.from_env()
+
+
+def _listen_fds() -> list[Any]:
+    from bbd.systemd import listen_fds
+
+    return listen_fds()
+
+
+def _attach_actuation(runtime: Any, hw: Any) -> None:
+    setter = getattr(runtime, "set_actuation", None)
+    if callable(setter):
+        setter(hw)
+    else:
+        runtime.actuation = hw
+
+
+def _safety_state(runtime: Any) -> str:
+    state = runtime.safety.state
+    return str(getattr(state, "value", state))
+
+
+def _loop_name(loop: asyncio.AbstractEventLoop) -> str:
+    mod = type(loop).__module__
+    return "uvloop" if mod.startswith("uvloop") else "asyncio"
+
+
+def _run(coro_factory: Callable[[], Coroutine[Any, Any, int]], loop_kind: str) -> int:
+    if loop_kind in ("auto", "uvloop"):
+        try:
+            import uvloop
+        except ImportError:
+            if loop_kind == "uvloop":
+                log.error("--loop uvloop: uvloop is not installed")
+                return EXIT_USAGE
+        else:
+            result: int = uvloop.run(coro_factory())
+            return result
+    code: int = asyncio.run(coro_factory())
+    return code
+
+
+def check_config(opts: Options) -> int:
+    """``bbd --check-config``: 0 and a summary, or 1 and the error."""
+    try:
+        loaded = load(opts)
+    except BbdError as e:
+        print(f"bbd: invalid: {e.message}", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as e:
+        print(f"bbd: cannot read: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"ok: {summary(loaded)}")
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `bbd` console script."""
+    opts = parse_args(argv)
+    setup_logging(opts.log_level or "info")
+    if opts.check_config:
+        return check_config(opts)
+    # the bus threads need the GIL often; FACTS.md "GIL starvation"
+    sys.setswitchinterval(0.001)
+    return _run(lambda: Daemon(opts).run(), opts.loop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

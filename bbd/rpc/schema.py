@@ -1,0 +1,398 @@
+"""Wire Structs of protocol version 1 (PROTOCOL.md "Messages" and "Methods").
+
+Shared by the daemon and every Python client; imports only msgspec and
+`bbd.errors` (no runtime, no event loop, no drivers), so `bbctl` stays light.
+
+Unknown keys are ignored everywhere (no ``forbid_unknown_fields``): that is the
+forward-compatibility rule of the protocol.
+
+Example::
+
+    body = encode(Request(id=1, method=Method.PING))
+    req = REQUEST_DECODER.decode(body)              # Request(id=1, method='ping', ...)
+    params = decode_params(Method.EXECUTE, b"...")  # ExecuteParams
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any
+
+import msgspec
+
+from bbd.errors import ErrorKind
+
+PROTOCOL_VERSION = 1
+#: `BBD_SOCKET` overrides it for clients, `bbd --socket` for the daemon
+DEFAULT_SOCKET = "/run/bbd/bbd.sock"
+SOCKET_ENV = "BBD_SOCKET"
+
+# ids are uint on the wire; msgspec bounds stop at int64, which no client reaches
+UInt = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+Seconds = Annotated[float, msgspec.Meta(ge=0)]
+Hz = Annotated[float, msgspec.Meta(gt=0)]
+
+
+class Role(StrEnum):
+    """What a connection may do (PROTOCOL.md "Access")."""
+
+    OPERATOR = "operator"
+    OBSERVER = "observer"
+    #: not listed in a configured `[access]`: only `hello` and `ping`
+    NONE = "none"
+
+
+class Method(StrEnum):
+    """The methods of protocol version 1. Extra methods (``sim.step``,
+    ``bus.scan``...) are registered by name on the server and are not listed."""
+
+    HELLO = "hello"
+    PING = "ping"
+    INFO = "info"
+    STATE = "state"
+    COMMANDS = "commands"
+    EXECUTE = "execute"
+    AWAIT = "await"
+    YIELD = "yield"
+    CANCEL = "cancel"
+    SUBSCRIBE = "subscribe"
+    UNSUBSCRIBE = "unsubscribe"
+    JOINTS = "joints"
+    SAFETY_DISARM = "safety.disarm"
+    SAFETY_FORCE_DISARM = "safety.force_disarm"
+    PARAMS_LIST = "params.list"
+    PARAMS_GET = "params.get"
+    PARAMS_SET = "params.set"
+    STATS = "stats"
+
+
+#: methods an observer may call (PROTOCOL.md "Access"); everything else is operator-only
+OBSERVER_METHODS: frozenset[str] = frozenset(
+    m.value
+    for m in (
+        Method.HELLO,
+        Method.PING,
+        Method.INFO,
+        Method.STATE,
+        Method.COMMANDS,
+        Method.JOINTS,
+        Method.AWAIT,
+        Method.YIELD,
+        Method.SUBSCRIBE,
+        Method.UNSUBSCRIBE,
+        Method.PARAMS_GET,
+        Method.PARAMS_LIST,
+        Method.STATS,
+    )
+)
+#: methods a peer with role `none` may call
+ANONYMOUS_METHODS: frozenset[str] = frozenset({Method.HELLO.value, Method.PING.value})
+
+
+def role_allows(role: Role, method: str, required: Role | None = None) -> bool:
+    """Whether `role` may call `method`; `required` overrides the built-in table
+    (for methods added with ``Server.add_method``).
+
+    Example::
+
+        role_allows(Role.OBSERVER, "execute")   # False
+    """
+    if role is Role.OPERATOR:
+        return True
+    if role is Role.NONE:
+        return method in ANONYMOUS_METHODS
+    if required is not None:
+        return required is not Role.OPERATOR
+    return method in OBSERVER_METHODS
+
+
+# --------------------------------------------------------------------------- envelopes
+
+
+class Request(msgspec.Struct):
+    """``{"id", "method", "params"}``. `params` stays raw until the method is
+    known, so each method decodes it with its own typed decoder."""
+
+    id: UInt
+    method: str
+    params: msgspec.Raw = msgspec.Raw(b"")
+
+
+class ErrorBody(msgspec.Struct):
+    kind: str
+    message: str = ""
+    data: dict[str, Any] = {}
+
+
+class ResultResponse(msgspec.Struct):
+    id: int
+    result: Any
+
+
+class ErrorResponse(msgspec.Struct):
+    id: int | None
+    error: ErrorBody
+
+
+class Event(msgspec.Struct, kw_only=True):
+    """A published message delivered to a subscription."""
+
+    event: str = "message"
+    sub: int
+    topic: list[str]
+    type: str
+    ts: float
+    payload: Any
+    dropped: int = 0
+
+
+class Incoming(msgspec.Struct, kw_only=True):
+    """Anything the daemon sends, as a client decodes it: a response (`id` with
+    `result` or `error`) or an event (`event`, `sub`...). `result` and `payload`
+    stay raw so the caller decodes them into the type the method returns."""
+
+    id: int | None = None
+    result: msgspec.Raw | msgspec.UnsetType = msgspec.UNSET
+    error: ErrorBody | None = None
+    event: str | None = None
+    sub: int | None = None
+    topic: list[str] = []
+    type: str = ""
+    ts: float = 0.0
+    payload: msgspec.Raw | msgspec.UnsetType = msgspec.UNSET
+    dropped: int = 0
+
+
+# --------------------------------------------------------------------------- params
+
+
+class NoParams(msgspec.Struct):
+    pass
+
+
+class HelloParams(msgspec.Struct):
+    client: str = ""
+    protocol: int = PROTOCOL_VERSION
+
+
+class ExecuteParams(msgspec.Struct):
+    command: str
+    args: dict[str, Any] = {}
+    wait: bool = False
+    timeout: Seconds | None = None
+
+
+class AwaitParams(msgspec.Struct):
+    id: str
+    timeout: Seconds | None = None
+
+
+class YieldParams(msgspec.Struct):
+    id: str
+    timeout: Seconds = 0.0
+
+
+class CancelParams(msgspec.Struct):
+    """Exactly one of `id`, `category`, `all` (checked by the server)."""
+
+    id: str | None = None
+    category: str | None = None
+    all: bool = False
+
+
+class SubscribeParams(msgspec.Struct):
+    topic: list[str]
+    types: list[str] | None = None
+    max_rate: Hz | None = None
+
+
+class UnsubscribeParams(msgspec.Struct):
+    sub: UInt
+
+
+class SafetyDisarmParams(msgspec.Struct):
+    reason: str = "safety.disarm"
+
+
+class ParamsGetParams(msgspec.Struct):
+    name: str
+
+
+class ParamsSetParams(msgspec.Struct):
+    name: str
+    value: Any
+
+
+#: the params Struct of each built-in method
+PARAMS: dict[Method, type[msgspec.Struct]] = {
+    Method.HELLO: HelloParams,
+    Method.PING: NoParams,
+    Method.INFO: NoParams,
+    Method.STATE: NoParams,
+    Method.COMMANDS: NoParams,
+    Method.EXECUTE: ExecuteParams,
+    Method.AWAIT: AwaitParams,
+    Method.YIELD: YieldParams,
+    Method.CANCEL: CancelParams,
+    Method.SUBSCRIBE: SubscribeParams,
+    Method.UNSUBSCRIBE: UnsubscribeParams,
+    Method.JOINTS: NoParams,
+    Method.SAFETY_DISARM: SafetyDisarmParams,
+    Method.SAFETY_FORCE_DISARM: NoParams,
+    Method.PARAMS_LIST: NoParams,
+    Method.PARAMS_GET: ParamsGetParams,
+    Method.PARAMS_SET: ParamsSetParams,
+    Method.STATS: NoParams,
+}
+
+# --------------------------------------------------------------------------- results
+
+
+class Hello(msgspec.Struct):
+    protocol: int
+    daemon: str
+    robot: str
+    role: str
+
+
+class Info(msgspec.Struct, kw_only=True):
+    robot: str
+    version: str
+    simulation: str | None = None
+    started_at: float = 0.0
+    pid: int = 0
+    states: list[str] = []
+    categories: dict[str, int] = {}
+
+
+class Executing(msgspec.Struct, kw_only=True):
+    id: str
+    command: str
+    category: str = "default"
+    started_at: float = 0.0
+
+
+class State(msgspec.Struct, kw_only=True):
+    """PROTOCOL.md "state". `categories` maps a name to ``[running, limit]``."""
+
+    state: str
+    operational_state: str
+    safety: str
+    executing: list[Executing] = []
+    categories: dict[str, tuple[int, int]] = {}
+
+
+class ArgumentInfo(msgspec.Struct, kw_only=True):
+    type: str
+    required: bool = False
+    default: Any = None
+    doc: str = ""
+    choices: list[Any] | None = None
+
+
+class CommandInfo(msgspec.Struct, kw_only=True):
+    name: str
+    doc: str = ""
+    category: str = "default"
+    allowed_states: list[str] = []
+    cancel: list[str] = []
+    timeout: float | None = None
+    arguments: dict[str, ArgumentInfo] = {}
+
+
+class Outcome(msgspec.Struct, kw_only=True):
+    """The result of a finished execution (PROTOCOL.md "Outcome")."""
+
+    id: str
+    command: str
+    ok: bool
+    value: Any = None
+    next_state: str | None = None
+    error: ErrorBody | None = None
+
+
+class Submitted(msgspec.Struct):
+    id: str
+
+
+class Cancelled(msgspec.Struct):
+    cancelled: list[str]
+
+
+class Subscribed(msgspec.Struct):
+    sub: int
+
+
+class JointSample(msgspec.Struct, kw_only=True):
+    position: float
+    velocity: float = 0.0
+    effort: float = 0.0
+    ts: float = 0.0
+
+
+class SafetyResult(msgspec.Struct):
+    state: str
+
+
+class ParamInfo(msgspec.Struct, kw_only=True):
+    value: Any
+    type: str = ""
+    min: float | None = None
+    max: float | None = None
+    doc: str = ""
+
+
+class ParamValue(msgspec.Struct):
+    value: Any
+
+
+class Empty(msgspec.Struct):
+    pass
+
+
+# --------------------------------------------------------------------------- codecs
+
+#: one encoder per process: msgspec encoders are reusable and not tied to a type
+ENCODER = msgspec.msgpack.Encoder()
+REQUEST_DECODER = msgspec.msgpack.Decoder(Request)
+INCOMING_DECODER = msgspec.msgpack.Decoder(Incoming)
+ANY_DECODER: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder()
+_PARAMS_DECODERS: dict[str, msgspec.msgpack.Decoder[Any]] = {
+    m.value: msgspec.msgpack.Decoder(t) for m, t in PARAMS.items()
+}
+_EMPTY_MAP = b"\x80"
+
+
+def encode(obj: Any) -> bytes:
+    """msgpack-encode a Struct, dict or any msgspec-encodable value."""
+    return ENCODER.encode(obj)
+
+
+def params_bytes(params: msgspec.Raw) -> bytes:
+    """The raw params of a request, ``{}`` when the key was absent."""
+    return bytes(params) if len(params) else _EMPTY_MAP
+
+
+def decode_params(method: str, raw: msgspec.Raw | bytes) -> Any:
+    """Decode the params of a built-in method into its Struct; a generic decode
+    (a dict) for any other method. Raises ``msgspec.ValidationError`` or
+    ``msgspec.DecodeError`` on a bad shape.
+
+    Example::
+
+        decode_params("await", encode({"id": "e1"}))   # AwaitParams(id='e1', timeout=None)
+    """
+    body = params_bytes(raw) if isinstance(raw, msgspec.Raw) else (raw or _EMPTY_MAP)
+    dec = _PARAMS_DECODERS.get(method)
+    if dec is None:
+        value = ANY_DECODER.decode(body)
+        if not isinstance(value, dict):
+            raise msgspec.ValidationError("params must be a map")
+        return value
+    return dec.decode(body)
+
+
+def error_body(kind: ErrorKind | str, message: str = "", **data: Any) -> ErrorBody:
+    """An `ErrorBody` from an `ErrorKind` (or a handler's own kind string)."""
+    k = kind.value if isinstance(kind, ErrorKind) else kind
+    return ErrorBody(kind=k, message=message or k, data=data)

@@ -1,0 +1,874 @@
+"""The asyncio Unix-socket server of protocol version 1 (PROTOCOL.md).
+
+One `Connection` (an `asyncio.Protocol`) per client: bytes go through the
+sans-I/O `FrameDecoder`, each frame is decoded with the reused typed decoders of
+`bbd.rpc.schema` and dispatched. Quick methods (`ping`, `state`, ...) are
+answered inline; methods that wait (`execute`, `await`, ...) run as one task
+each, so a blocking `await` never blocks its connection, and responses go out
+in completion order, matched by `id`. Each subscription is a forwarding task
+reading its own bounded pubsub queue.
+
+Example::
+
+    server = Server(runtime, access=AccessPolicy())
+    server.add_method("sim.step", step_handler, "operator")
+    await server.start_unix("/run/bbd/bbd.sock", group="bbd")
+    ...
+    server.stop_accepting()
+    await server.close()
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import grp
+import inspect
+import logging
+import math
+import os
+import pwd
+import socket
+import stat
+import struct
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, cast
+
+import msgspec
+
+import bbd
+from bbd.errors import BbdError, ErrorKind
+from bbd.rpc import schema
+from bbd.rpc.framing import DEFAULT_MAX_FRAME, FrameDecoder, FrameTooLarge, encode_frame
+from bbd.rpc.schema import Method, Role
+
+if TYPE_CHECKING:
+    from bbd.runtime import Runtime
+
+log = logging.getLogger("bbd.rpc")
+
+#: an extra method: ``async def handler(params) -> result`` (raise BbdError to refuse)
+ExtraHandler = Callable[[Mapping[str, Any]], Awaitable[Any]]
+_PEERCRED = struct.Struct("3i")
+_HAS_PEERCRED = hasattr(socket, "SO_PEERCRED")
+
+
+# --------------------------------------------------------------------------- access
+
+
+@dataclass
+class AccessPolicy:
+    """Roles from peer credentials (PROTOCOL.md "Access", config ``[access]``).
+
+    uid 0 and the daemon's own uid are always operators. `operators` and
+    `observers` list user names and ``@group`` names. With `operators` empty,
+    members of `default_group` are operators. With `observers` empty, every
+    other peer is an observer; with `observers` set, a peer in neither list gets
+    role `none` (only `hello` and `ping`).
+
+    Example::
+
+        policy = AccessPolicy(operators=["alice", "@robotics"])
+        policy.role_for(uid=1000, gid=1000)     # Role.OPERATOR if alice or in robotics
+    """
+
+    operators: list[str] = field(default_factory=list)
+    observers: list[str] = field(default_factory=list)
+    default_group: str = "bbd"
+    daemon_uid: int = field(default_factory=os.getuid)
+    _cache: dict[tuple[int, int], Role] = field(default_factory=dict, repr=False)
+
+    def role_for(self, uid: int, gid: int) -> Role:
+        """The role of a peer. Name and group lookups are cached per (uid, gid):
+        NSS may be slow and connections are frequent."""
+        if uid in (0, self.daemon_uid):
+            return Role.OPERATOR
+        key = (uid, gid)
+        cached = self._cache.get(key)
+        if cached is None:
+            cached = self._compute(uid, gid)
+            self._cache[key] = cached
+        return cached
+
+    def _compute(self, uid: int, gid: int) -> Role:
+        names = _principals(uid, gid)
+        operators = self.operators or [f"@{self.default_group}"]
+        if names & set(operators):
+            return Role.OPERATOR
+        if not self.observers or names & set(self.observers):
+            return Role.OBSERVER
+        return Role.NONE
+
+
+def _principals(uid: int, gid: int) -> set[str]:
+    """The user's name and ``@group`` for each group the user is in."""
+    out: set[str] = set()
+    try:
+        user = pwd.getpwuid(uid).pw_name
+    except KeyError:
+        user = None
+    gids = {gid}
+    if user is not None:
+        out.add(user)
+        with contextlib.suppress(KeyError, OSError):
+            gids.update(os.getgrouplist(user, gid))
+    for g in gids:
+        with contextlib.suppress(KeyError):
+            out.add("@" + grp.getgrgid(g).gr_name)
+    return out
+
+
+# --------------------------------------------------------------------------- limits
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-connection limits (daemon config)."""
+
+    max_frame: int = DEFAULT_MAX_FRAME
+    max_in_flight: int = 64
+    subscriber_queue: int = 256
+
+
+@dataclass
+class _Spec:
+    handler: Callable[..., Any]
+    required: Role | None  # None = the built-in table (schema.OBSERVER_METHODS)
+    is_async: bool
+    builtin: bool
+
+
+@dataclass
+class _Sub:
+    id: int
+    params: schema.SubscribeParams
+    task: asyncio.Task[None] | None = None
+    handle: Any = None  # the pubsub Subscription
+
+
+# --------------------------------------------------------------------------- connection
+
+
+class Connection(asyncio.Protocol):
+    """One client. Created by the server for every accepted socket."""
+
+    def __init__(self, server: Server) -> None:
+        self.server = server
+        self.transport: asyncio.Transport | None = None
+        self.decoder = FrameDecoder(server.limits.max_frame)
+        self.role = Role.OBSERVER
+        self.pid = self.uid = self.gid = -1
+        self.in_flight = 0
+        self.tasks: set[asyncio.Task[None]] = set()
+        self.subs: dict[int, _Sub] = {}
+        self.next_sub = 1
+        self.client = ""
+        self._writable = asyncio.Event()
+        self._writable.set()
+        self.closed = False
+        self.eof = False
+
+    # ---- asyncio.Protocol
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # uvloop's transports implement the interface without subclassing it
+        self.transport = cast(asyncio.Transport, transport)
+        sock = transport.get_extra_info("socket")
+        if _HAS_PEERCRED and sock is not None:
+            try:
+                raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+                self.pid, self.uid, self.gid = _PEERCRED.unpack(raw)
+            except OSError:
+                pass
+        if self.uid >= 0:
+            self.role = self.server.access.role_for(self.uid, self.gid)
+        else:
+            # no credentials (not AF_UNIX, or an unusual kernel): least privilege
+            self.role = Role.NONE
+        self.server._connected(self)
+
+    def data_received(self, data: bytes) -> None:
+        try:
+            frames = self.decoder.feed(data)
+        except FrameTooLarge as e:
+            self.server.counters["frames_too_large"] += 1
+            self.send_error(None, e)
+            self.close()
+            return
+        for body in frames:
+            if self.closed:
+                return
+            self.server._dispatch(self, body)
+
+    def eof_received(self) -> bool | None:
+        # a half-closed peer still gets the answers to what it sent
+        self.eof = True
+        return True if self.tasks else None
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.closed = True
+        if self.decoder.in_frame:
+            log.debug("client pid %d left mid-frame (%d bytes)", self.pid, self.decoder.buffered)
+        for task in list(self.tasks):
+            task.cancel()
+        for sub in list(self.subs.values()):
+            self.server._end_sub(sub)
+        self.subs.clear()
+        self._writable.set()
+        self.server._disconnected(self)
+
+    def pause_writing(self) -> None:
+        self._writable.clear()
+
+    def resume_writing(self) -> None:
+        self._writable.set()
+
+    # ---- sending
+    async def writable(self) -> None:
+        """Wait while the peer is not reading (transport buffer above its high
+        mark), so a slow subscriber backs up into its own bounded queue."""
+        await self._writable.wait()
+
+    def send(self, obj: Any) -> None:
+        if self.closed or self.transport is None or self.transport.is_closing():
+            return
+        self.transport.write(encode_frame(schema.encode(obj)))
+
+    def send_result(self, req_id: int, result: Any) -> None:
+        self.send(schema.ResultResponse(id=req_id, result=result))
+
+    def send_error(self, req_id: int | None, err: BbdError) -> None:
+        self.server.counters_errors[err.kind_name] += 1
+        body = schema.ErrorBody(kind=err.kind_name, message=err.message, data=err.data)
+        self.send(schema.ErrorResponse(id=req_id, error=body))
+
+    def close(self) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.close()  # flushes what is buffered first
+
+
+# --------------------------------------------------------------------------- server
+
+
+class Server:
+    """The RPC server. `runtime` is a `bbd.runtime.Runtime` (or anything with its
+    API); `set_runtime` swaps it on reload, carrying subscriptions over."""
+
+    def __init__(
+        self,
+        runtime: Runtime,
+        *,
+        access: AccessPolicy | None = None,
+        limits: Limits | None = None,
+        simulation: str | None = None,
+        started_at: float | None = None,
+    ) -> None:
+        self.runtime = runtime
+        self.access = access or AccessPolicy()
+        self.limits = limits or Limits()
+        self.simulation = simulation
+        self.started_at = time.time() if started_at is None else started_at
+        self.connections: set[Connection] = set()
+        self.counters: Counter[str] = Counter()
+        self.counters_errors: Counter[str] = Counter()
+        self.counters_methods: Counter[str] = Counter()
+        #: name -> () -> dict, merged into `stats` (hardware, loop lag...)
+        self.stats_sources: dict[str, Callable[[], Mapping[str, Any]]] = {}
+        self.draining = False
+        self._server: asyncio.AbstractServer | None = None
+        self._path: str | None = None
+        self._methods: dict[str, _Spec] = {}
+        self._register_builtins()
+
+    # ---- methods
+    def _register_builtins(self) -> None:
+        table: dict[Method, Callable[..., Any]] = {
+            Method.HELLO: self._hello,
+            Method.PING: self._ping,
+            Method.INFO: self._info,
+            Method.STATE: self._state,
+            Method.COMMANDS: self._commands,
+            Method.EXECUTE: self._execute,
+            Method.AWAIT: self._await,
+            Method.YIELD: self._yield,
+            Method.CANCEL: self._cancel,
+            Method.SUBSCRIBE: self._subscribe,
+            Method.UNSUBSCRIBE: self._unsubscribe,
+            Method.JOINTS: self._joints,
+            Method.SAFETY_DISARM: self._safety_disarm,
+            Method.SAFETY_FORCE_DISARM: self._force_disarm,
+            Method.PARAMS_LIST: self._params_list,
+            Method.PARAMS_GET: self._params_get,
+            Method.PARAMS_SET: self._params_set,
+            Method.STATS: self._stats,
+        }
+        for m, h in table.items():
+            self._methods[m.value] = _Spec(h, None, inspect.iscoroutinefunction(h), True)
+
+    def add_method(self, name: str, handler: ExtraHandler, role: Role | str) -> None:
+        """Register an extra method, e.g. ``sim.step`` or ``bus.scan``.
+
+        `handler(params)` gets the params map and returns the result (anything
+        msgpack-encodable); it raises `BbdError` to refuse. `role` is the least
+        role allowed to call it. The ``params.*`` built-ins may be replaced (by
+        a parameter store); other built-ins may not.
+
+        Example::
+
+            async def step(params):
+                return {"ticks": params.get("ticks", 1)}
+            server.add_method("sim.step", step, "operator")
+        """
+        existing = self._methods.get(name)
+        if existing is not None and existing.builtin and not name.startswith("params."):
+            raise ValueError(f"method {name!r} is built in and cannot be replaced")
+        r = Role(role)
+
+        async def call(conn: Connection, params: Mapping[str, Any]) -> Any:
+            return await handler(params)
+
+        self._methods[name] = _Spec(call, r, True, False)
+
+    def remove_method(self, name: str) -> None:
+        """Drop an extra method (the hardware's, when it is rebuilt on reload)."""
+        spec = self._methods.get(name)
+        if spec is not None and not spec.builtin:
+            del self._methods[name]
+
+    def methods(self) -> list[str]:
+        return sorted(self._methods)
+
+    # ---- lifecycle
+    async def start_unix(self, path: str, group: str | None = "bbd", mode: int = 0o660) -> None:
+        """Bind `path` (mode 0660, group `group`), replacing a stale socket file.
+
+        Raises `SocketInUse` if a live daemon answers there, `OSError` for
+        anything else the kernel refuses.
+        """
+        sock = bind_unix(path, group=group, mode=mode)
+        self._path = path
+        await self.start_socket(sock)
+
+    async def start_socket(self, sock: socket.socket) -> None:
+        """Serve on an already listening socket (systemd socket activation)."""
+        sock.setblocking(False)
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_unix_server(
+            lambda: Connection(self), sock=sock, backlog=128
+        )
+
+    @property
+    def path(self) -> str | None:
+        """The socket path this server bound (None under socket activation)."""
+        return self._path
+
+    def stop_accepting(self) -> None:
+        """Close the listening socket; connected clients stay. Later requests
+        that need the runtime answer `unavailable`."""
+        self.draining = True
+        if self._server is not None:
+            self._server.close()
+
+    async def close(self, grace: float = 1.0) -> None:
+        """Stop accepting, let in-flight requests finish for up to `grace`
+        seconds, close every connection and remove the socket file we bound."""
+        self.stop_accepting()
+        pending = [t for c in self.connections for t in c.tasks]
+        if pending:
+            await asyncio.wait(pending, timeout=grace)
+        for conn in list(self.connections):
+            for sub in list(conn.subs.values()):
+                self._end_sub(sub)
+            conn.close()
+        if self._server is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), timeout=grace)
+        if self._path is not None:
+            remove_socket(self._path)
+            self._path = None
+
+    def set_runtime(self, runtime: Runtime) -> None:
+        """Swap the runtime (SIGHUP reload). Subscriptions move to the new
+        runtime's pubsub; requests already running finish on the old one."""
+        self.runtime = runtime
+        for conn in self.connections:
+            for sub in conn.subs.values():
+                self._start_forwarder(conn, sub)
+
+    def _connected(self, conn: Connection) -> None:
+        self.connections.add(conn)
+        self.counters["connections_total"] += 1
+        log.debug("client connected: pid %d uid %d role %s", conn.pid, conn.uid, conn.role.value)
+
+    def _disconnected(self, conn: Connection) -> None:
+        self.connections.discard(conn)
+
+    # ---- dispatch
+    def _dispatch(self, conn: Connection, body: bytes) -> None:
+        self.counters["requests"] += 1
+        try:
+            req = schema.REQUEST_DECODER.decode(body)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            conn.send_error(_salvage_id(body), _bad_request(body, e))
+            return
+        method = req.method
+        spec = self._methods.get(method)
+        if spec is None:
+            conn.send_error(
+                req.id,
+                BbdError(ErrorKind.UNKNOWN_METHOD, f"unknown method {method!r}", method=method),
+            )
+            return
+        self.counters_methods[method] += 1
+        if not schema.role_allows(conn.role, method, spec.required):
+            conn.send_error(
+                req.id,
+                BbdError(
+                    ErrorKind.FORBIDDEN,
+                    f"{method} is not allowed for role {conn.role.value}",
+                    method=method,
+                    role=conn.role.value,
+                ),
+            )
+            return
+        if self.draining and method not in schema.ANONYMOUS_METHODS:
+            conn.send_error(
+                req.id, BbdError(ErrorKind.UNAVAILABLE, "the daemon is shutting down")
+            )
+            return
+        try:
+            params = schema.decode_params(method, req.params)
+        except (msgspec.ValidationError, msgspec.DecodeError) as e:
+            conn.send_error(
+                req.id,
+                BbdError(ErrorKind.INVALID_PARAMS, f"{method}: {e}", method=method, reason=str(e)),
+            )
+            return
+        if not spec.is_async:
+            try:
+                result = spec.handler(conn, params)
+            except Exception as e:
+                conn.send_error(req.id, self._as_error(method, e))
+                return
+            conn.send_result(req.id, result)
+            return
+        if conn.in_flight >= self.limits.max_in_flight:
+            conn.send_error(
+                req.id,
+                BbdError(
+                    ErrorKind.BUSY,
+                    f"too many requests in flight on this connection "
+                    f"(limit {self.limits.max_in_flight})",
+                    limit=self.limits.max_in_flight,
+                ),
+            )
+            return
+        conn.in_flight += 1
+        task = asyncio.get_running_loop().create_task(
+            self._run(conn, req.id, method, spec, params)
+        )
+        conn.tasks.add(task)
+        task.add_done_callback(conn.tasks.discard)
+
+    async def _run(
+        self, conn: Connection, req_id: int, method: str, spec: _Spec, params: Any
+    ) -> None:
+        try:
+            result = await spec.handler(conn, params)
+        except asyncio.CancelledError:
+            # the client went away (or we are closing): nobody to answer
+            raise
+        except Exception as e:
+            conn.send_error(req_id, self._as_error(method, e))
+        else:
+            conn.send_result(req_id, result)
+        finally:
+            conn.in_flight -= 1
+            if conn.eof and conn.in_flight == 0:
+                conn.close()
+
+    def _as_error(self, method: str, e: Exception) -> BbdError:
+        if isinstance(e, BbdError):
+            return e
+        if isinstance(e, msgspec.ValidationError):
+            return BbdError(ErrorKind.INVALID_PARAMS, f"{method}: {e}", reason=str(e))
+        log.exception("internal error in %s", method)
+        return BbdError(ErrorKind.INTERNAL, f"{method}: internal error: {type(e).__name__}: {e}")
+
+    # ---- built-in methods (sync ones answer inline)
+    def _hello(self, conn: Connection, p: schema.HelloParams) -> schema.Hello:
+        conn.client = p.client
+        return schema.Hello(
+            protocol=schema.PROTOCOL_VERSION,
+            daemon=bbd.__version__,
+            robot=self.runtime.robot.name,
+            role=conn.role.value,
+        )
+
+    def _ping(self, conn: Connection, p: schema.NoParams) -> schema.Empty:
+        return schema.Empty()
+
+    def _info(self, conn: Connection, p: schema.NoParams) -> schema.Info:
+        robot = self.runtime.robot
+        snap = self.runtime.state()
+        return schema.Info(
+            robot=robot.name,
+            version=bbd.__version__,
+            simulation=self.simulation,
+            started_at=self.started_at,
+            pid=os.getpid(),
+            states=_state_names(robot),
+            categories={name: int(v[1]) for name, v in snap.categories.items()},
+        )
+
+    def _state(self, conn: Connection, p: schema.NoParams) -> Any:
+        return self.runtime.state()
+
+    def _commands(self, conn: Connection, p: schema.NoParams) -> Any:
+        return self.runtime.commands()
+
+    async def _execute(self, conn: Connection, p: schema.ExecuteParams) -> Any:
+        exec_id = await self.runtime.execute(p.command, p.args)
+        if not p.wait:
+            return schema.Submitted(id=exec_id)
+        return _wire(await self._wait(exec_id, p.timeout))
+
+    async def _wait(self, exec_id: str, timeout: float | None) -> Any:
+        try:
+            return await self.runtime.wait(exec_id, timeout)
+        except BbdError as e:
+            if e.kind_name == ErrorKind.TIMEOUT.value and "id" not in e.data:
+                e.data["id"] = exec_id
+            raise
+
+    async def _await(self, conn: Connection, p: schema.AwaitParams) -> Any:
+        return _wire(await self._wait(p.id, p.timeout))
+
+    async def _yield(self, conn: Connection, p: schema.YieldParams) -> Any:
+        if p.timeout > 0:
+            try:
+                return _wire(await self.runtime.wait(p.id, p.timeout))
+            except BbdError as e:
+                if e.kind_name != ErrorKind.TIMEOUT.value:
+                    raise
+                return None
+        outcome = self.runtime.poll(p.id)
+        return None if outcome is None else _wire(outcome)
+
+    def _cancel(self, conn: Connection, p: schema.CancelParams) -> schema.Cancelled:
+        given = sum((p.id is not None, p.category is not None, p.all))
+        if given != 1:
+            raise BbdError(
+                ErrorKind.INVALID_PARAMS,
+                "cancel takes exactly one of: id, category, all=true",
+                method="cancel",
+            )
+        if p.id is not None:
+            ids = self.runtime.cancel(exec_id=p.id)
+        elif p.category is not None:
+            ids = self.runtime.cancel(category=p.category)
+        else:
+            ids = self.runtime.cancel(all=True)
+        return schema.Cancelled(cancelled=list(ids))
+
+    def _joints(self, conn: Connection, p: schema.NoParams) -> Any:
+        return self.runtime.joints()
+
+    async def _safety_disarm(self, conn: Connection, p: schema.SafetyDisarmParams) -> Any:
+        state = await self.runtime.estop(p.reason)
+        return schema.SafetyResult(state=_enum_value(state))
+
+    async def _force_disarm(self, conn: Connection, p: schema.NoParams) -> Any:
+        state = await self.runtime.force_disarm()
+        return schema.SafetyResult(state=_enum_value(state))
+
+    # params.* until a parameter store replaces them with add_method
+    def _params_list(self, conn: Connection, p: schema.NoParams) -> dict[str, Any]:
+        return {}
+
+    def _params_get(self, conn: Connection, p: schema.ParamsGetParams) -> Any:
+        raise BbdError(ErrorKind.UNKNOWN_PARAM, f"unknown parameter {p.name!r}", name=p.name)
+
+    def _params_set(self, conn: Connection, p: schema.ParamsSetParams) -> Any:
+        raise BbdError(ErrorKind.UNKNOWN_PARAM, f"unknown parameter {p.name!r}", name=p.name)
+
+    def _stats(self, conn: Connection, p: schema.NoParams) -> dict[str, Any]:
+        return self.stats()
+
+    def stats(self) -> dict[str, Any]:
+        """Daemon counters: the server's, the runtime's and every stats source."""
+        out: dict[str, Any] = {
+            "rpc": {
+                "requests": self.counters["requests"],
+                "connections": len(self.connections),
+                "connections_total": self.counters["connections_total"],
+                "in_flight": sum(c.in_flight for c in self.connections),
+                "subscriptions": sum(len(c.subs) for c in self.connections),
+                "events_sent": self.counters["events_sent"],
+                "events_dropped": self.counters["events_dropped"],
+                "frames_too_large": self.counters["frames_too_large"],
+                "errors": dict(self.counters_errors),
+                "methods": dict(self.counters_methods),
+            },
+            "uptime": time.time() - self.started_at,
+        }
+        runtime_stats = getattr(self.runtime, "stats", None)
+        if callable(runtime_stats):
+            out["runtime"] = runtime_stats()
+        for name, source in self.stats_sources.items():
+            try:
+                out[name] = dict(source())
+            except Exception as e:  # a broken source must not break stats
+                out[name] = {"error": f"{type(e).__name__}: {e}"}
+        return out
+
+    # ---- subscriptions
+    def _subscribe(self, conn: Connection, p: schema.SubscribeParams) -> schema.Subscribed:
+        # an empty path is "everything", which we allow; an empty segment is a typo
+        if not all(p.topic):
+            raise BbdError(
+                ErrorKind.INVALID_PARAMS, "topic segments must be non-empty", topic=p.topic
+            )
+        sub = _Sub(id=conn.next_sub, params=p)
+        conn.next_sub += 1
+        conn.subs[sub.id] = sub
+        self._start_forwarder(conn, sub)
+        return schema.Subscribed(sub=sub.id)
+
+    def _unsubscribe(self, conn: Connection, p: schema.UnsubscribeParams) -> schema.Empty:
+        sub = conn.subs.pop(p.sub, None)
+        if sub is not None:
+            self._end_sub(sub)
+        return schema.Empty()
+
+    def _start_forwarder(self, conn: Connection, sub: _Sub) -> None:
+        self._end_sub(sub)
+        p = sub.params
+        sub.handle = self.runtime.pubsub.subscribe(
+            list(p.topic), types=p.types, maxsize=self.limits.subscriber_queue
+        )
+        sub.task = asyncio.get_running_loop().create_task(self._forward(conn, sub, sub.handle))
+
+    def _end_sub(self, sub: _Sub) -> None:
+        if sub.task is not None:
+            sub.task.cancel()
+            sub.task = None
+        if sub.handle is not None:
+            with contextlib.suppress(Exception):
+                sub.handle.close()
+            sub.handle = None
+
+    async def _forward(self, conn: Connection, sub: _Sub, handle: Any) -> None:
+        """Move messages from one pubsub queue to the socket.
+
+        With `max_rate`, messages that arrive before the next slot are coalesced:
+        the newest wins when the slot comes and the others count as dropped, so
+        the last state of a topic is always delivered.
+        """
+        loop = asyncio.get_running_loop()
+        gap = 1.0 / sub.params.max_rate if sub.params.max_rate else 0.0
+        next_slot = -math.inf
+        try:
+            while not conn.closed:
+                msg = await handle.get()
+                dropped = int(getattr(msg, "dropped", 0))
+                if gap:
+                    wait = next_slot - loop.time()
+                    while wait > 0:
+                        try:
+                            newer = await asyncio.wait_for(handle.get(), wait)
+                        except TimeoutError:
+                            break
+                        # the one replaced, and any the queue lost before the newer one
+                        dropped += 1 + int(getattr(newer, "dropped", 0))
+                        msg = newer
+                        wait = next_slot - loop.time()
+                    next_slot = loop.time() + gap
+                await conn.writable()
+                payload = msg.payload
+                type_name = getattr(type(payload), "type_name", None)
+                event = schema.Event(
+                    sub=sub.id,
+                    topic=list(msg.topic),
+                    type=type_name() if callable(type_name) else type(payload).__name__,
+                    ts=float(msg.ts),
+                    payload=payload,
+                    dropped=dropped,
+                )
+                conn.send(event)
+                self.counters["events_sent"] += 1
+                self.counters["events_dropped"] += dropped
+        except (EOFError, StopAsyncIteration, asyncio.CancelledError):
+            pass
+        except Exception:
+            log.exception("subscription %d of pid %d failed", sub.id, conn.pid)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _wire(obj: Any) -> Any:
+    to_wire = getattr(obj, "to_wire", None)
+    return to_wire() if callable(to_wire) else obj
+
+
+def _enum_value(v: Any) -> str:
+    return str(getattr(v, "value", v))
+
+
+def _state_names(robot: Any) -> list[str]:
+    states = getattr(robot, "states", None)
+    if states is None:
+        return []
+    return [str(getattr(s, "name", s)) for s in states]
+
+
+def _salvage_id(body: bytes) -> int | None:
+    """The id of a request that failed validation, when it has a usable one."""
+    try:
+        value = schema.ANY_DECODER.decode(body)
+    except Exception:
+        return None
+    if isinstance(value, dict):
+        rid = value.get("id")
+        if isinstance(rid, int) and not isinstance(rid, bool) and 0 <= rid < 2**63:
+            return rid
+    return None
+
+
+def _bad_request(body: bytes, e: Exception) -> BbdError:
+    try:
+        value = schema.ANY_DECODER.decode(body)
+    except Exception:
+        return BbdError(ErrorKind.BAD_REQUEST, "frame is not valid MessagePack", reason=str(e))
+    if not isinstance(value, dict):
+        return BbdError(
+            ErrorKind.BAD_REQUEST,
+            f"a request must be a map, got {type(value).__name__}",
+            reason="not a map",
+        )
+    return BbdError(ErrorKind.BAD_REQUEST, f"malformed request: {e}", reason=str(e))
+
+
+# --------------------------------------------------------------------------- the socket file
+
+
+class SocketInUse(BbdError):
+    """Another live daemon answers on the socket path."""
+
+    def __init__(self, path: str, pid: int | None) -> None:
+        who = f" (pid {pid})" if pid else ""
+        super().__init__(
+            ErrorKind.UNAVAILABLE,
+            f"another bbd is already running on {path}{who}; stop it or use --socket",
+            path=path,
+            pid=pid,
+        )
+
+
+def probe_socket(path: str, timeout: float = 0.5) -> tuple[bool, int | None]:
+    """Whether something accepts connections on `path`, and its pid.
+
+    Example::
+
+        alive, pid = probe_socket("/run/bbd/bbd.sock")
+    """
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    try:
+        s.connect(path)
+    except (ConnectionRefusedError, FileNotFoundError):
+        return False, None
+    except OSError as e:
+        if e.errno in (errno.ECONNREFUSED, errno.ENOENT, errno.ENOTSOCK):
+            return False, None
+        # EAGAIN (backlog full) or a timeout: someone is there
+        return True, None
+    else:
+        pid: int | None = None
+        if _HAS_PEERCRED:
+            with contextlib.suppress(OSError):
+                raw = s.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+                pid = _PEERCRED.unpack(raw)[0] or None
+        return True, pid
+    finally:
+        s.close()
+
+
+def check_socket_path(path: str) -> None:
+    """Refuse a live daemon on `path`; remove a stale socket file left by a dead
+    one. A path that exists and is not a socket is left alone (an error)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise BbdError(
+            ErrorKind.INVALID_ARGUMENT,
+            f"{path} exists and is not a socket; refusing to replace it",
+            path=path,
+        )
+    alive, pid = probe_socket(path)
+    if alive:
+        raise SocketInUse(path, pid)
+    log.info("removing stale socket %s", path)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(path)
+
+
+def bind_unix(path: str, group: str | None = "bbd", mode: int = 0o660) -> socket.socket:
+    """A listening AF_UNIX socket at `path` with `mode` and `group`.
+
+    The umask is set around `bind` so the file never exists with wider
+    permissions. A missing group keeps the daemon's own group, with a warning.
+    """
+    check_socket_path(path)
+    parent = os.path.dirname(path) or "."
+    if not os.path.isdir(parent):
+        os.makedirs(parent, mode=0o755, exist_ok=True)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old = os.umask(0o777 & ~mode)
+    try:
+        sock.bind(path)
+    except BaseException:
+        sock.close()
+        raise
+    finally:
+        os.umask(old)
+    try:
+        os.chmod(path, mode)
+        if group:
+            try:
+                gid = grp.getgrnam(group).gr_gid
+            except KeyError:
+                log.warning(
+                    "socket group %r does not exist; %s keeps group %s", group, path,
+                    _group_name(os.getgid()),
+                )
+            else:
+                try:
+                    os.chown(path, -1, gid)
+                except PermissionError:
+                    log.warning("cannot give %s to group %r (not a member)", path, group)
+        sock.listen(128)
+    except BaseException:
+        sock.close()
+        remove_socket(path)
+        raise
+    return sock
+
+
+def _group_name(gid: int) -> str:
+    try:
+        return grp.getgrgid(gid).gr_name
+    except KeyError:
+        return str(gid)
+
+
+def remove_socket(path: str) -> None:
+    """Unlink our socket file (ignoring one already gone)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(path)

@@ -1,0 +1,47 @@
+"""Command handlers for the integration tests (put on PYTHONPATH by conftest).
+
+Each one makes a daemon behaviour observable from a client: a command that
+runs until cancelled, one that fails, one that crashes, one that publishes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from bbd.command import Context, Err
+from bbd.messages import Text
+
+
+async def echo(goal: dict[str, Any], ctx: Context) -> Any:
+    """Return the arguments it was given (after validation and defaults)."""
+    return goal
+
+
+async def hold(goal: dict[str, Any], ctx: Context) -> Any:
+    """Run until cancelled (or the daemon stops)."""
+    await asyncio.Event().wait()
+
+
+async def sleep(goal: dict[str, Any], ctx: Context) -> Any:
+    """Finish after `seconds`; for tests that need a command to end by itself."""
+    await asyncio.sleep(float(goal["seconds"]))
+    return goal["seconds"]
+
+
+async def boom(goal: dict[str, Any], ctx: Context) -> Any:
+    raise RuntimeError("the handler exploded")
+
+
+async def fail(goal: dict[str, Any], ctx: Context) -> Any:
+    return Err("nope", "it failed on purpose", answer=42)
+
+
+async def chatter(goal: dict[str, Any], ctx: Context) -> Any:
+    """Publish `count` Text messages on ["test", "chatter"] as fast as it can."""
+    n = int(goal["count"])
+    for i in range(n):
+        ctx.publish(["test", "chatter"], Text(text=str(i), data={"i": i}))
+        if i % 64 == 63:
+            await asyncio.sleep(0)
+    return n
