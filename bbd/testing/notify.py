@@ -21,12 +21,14 @@ import os
 import select
 import socket
 import struct
+import subprocess
 import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 _UCRED = struct.Struct("3i")  # struct ucred {pid_t pid; uid_t uid; gid_t gid;}
 
@@ -146,32 +148,51 @@ class NotifyListener:
             return [line for msg in self.messages for line in msg.lines]
 
     def wait_for(self, line: str, timeout: float = 5.0, *,
-                 after: NotifyMessage | int | None = None) -> NotifyMessage:
+                 after: NotifyMessage | int | None = None,
+                 proc: subprocess.Popen[Any] | None = None) -> NotifyMessage:
         """The first datagram containing `line` (``"READY=1"``, or a ``KEY=`` prefix).
 
         `line` ending in ``=`` matches any value of that key (``"STATUS="``).
         `after` skips datagrams up to and including that one (or index).
+        With `proc`, gives up as soon as that process has exited (and all it
+        sent has been read) instead of waiting out the timeout.
         Raises TimeoutError listing what did arrive.
 
         Example::
 
-            ready = nl.wait_for("READY=1", timeout=10)
+            ready = nl.wait_for("READY=1", timeout=10, proc=daemon)
             nl.wait_for("WATCHDOG=1", timeout=2, after=ready)
         """
         start = 0 if after is None else (after.index if isinstance(after, NotifyMessage)
                                          else after) + 1
         deadline = time.monotonic() + timeout
+        final = False
         with self._cond:
             while True:
                 for msg in self.messages[start:]:
                     if _matches(msg, line):
                         return msg
                 remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                exited = proc is not None and proc.poll() is not None and self._drained()
+                if exited and not final:
+                    # The receiver thread may hold a datagram it read but has not
+                    # appended yet (it waits for this lock): one more short wait.
+                    final = True
+                    self._cond.wait(0.05)
+                    continue
+                if remaining <= 0 or exited:
                     got = [m.raw for m in self.messages]
-                    raise TimeoutError(f"no {line!r} within {timeout} s on "
-                                       f"{self.address}; received {got!r}")
-                self._cond.wait(remaining)
+                    why = (f"process {proc.pid} exited with {proc.returncode}"
+                           if exited and proc is not None else f"within {timeout} s")
+                    raise TimeoutError(f"no {line!r} {why} on {self.address}; "
+                                       f"received {got!r}")
+                self._cond.wait(remaining if proc is None else min(remaining, 0.05))
+
+    def _drained(self) -> bool:
+        # Nothing left in the socket's receive queue (the sender is gone, so
+        # what is there is all there will be; the thread reads it promptly).
+        ready, _, _ = select.select([self._sock.fileno()], [], [], 0)
+        return not ready
 
     def matching(self, line: str) -> list[NotifyMessage]:
         """Every datagram received so far that contains `line` (same rule as `wait_for`)."""
