@@ -385,6 +385,14 @@ def convert(value: Any, tp: type[T], path: str, file: str) -> T:
                               "required key is missing") from None
         text = msg.replace("`", "")
         text = text[0].lower() + text[1:] if text else text
+        if text.startswith("invalid enum value") and segments:
+            parent = _struct_at(tp, segments[:-1])
+            hint = typing.get_type_hints(parent).get(segments[-1]) if parent else None
+            options = [a for a in typing.get_args(hint) if isinstance(a, str)]
+            for arg in typing.get_args(hint):  # Literal inside Optional
+                options += [a for a in typing.get_args(arg) if isinstance(a, str)]
+            if options:
+                text += "; expected one of: " + ", ".join(options)
         raise ConfigError(file, _join(path, at), text) from None
 
 
@@ -632,11 +640,6 @@ class _Builder:
             arguments[arg_name] = self.argument(name, arg_name, v)
         # handler options: checked against __init__ without running it
         if isinstance(handler, type):
-            try:
-                inspect.signature(handler).bind(**cf.options)
-            except TypeError as e:
-                raise self.err(path + ".options", f"options do not fit {cf.handler}: {e}") \
-                    from None
             for opt in getattr(handler, "state_options", ()):
                 target = cf.options.get(opt)
                 if target is None:
@@ -645,6 +648,11 @@ class _Builder:
                 if target not in states:
                     raise self.err(f"{path}.options.{opt}", f"unknown state {target!r}; "
                                    "expected one of: " + ", ".join(states))
+            try:
+                inspect.signature(handler).bind(**cf.options)
+            except TypeError as e:
+                raise self.err(path + ".options", f"options do not fit {cf.handler}: {e}") \
+                    from None
         elif cf.options:
             raise self.err(path + ".options", "a plain async handler takes no options")
         doc = cf.doc or (inspect.getdoc(handler) or "").split("\n\n")[0].strip()

@@ -26,7 +26,15 @@ from bbd.robot import ArgType, ArgumentSpec, Robot
 from bbd.safety import SafetyState
 
 
-class Arm(Command):
+class _NoOptions(Command):
+    """A built-in that takes no handler options (a typo in the robot file's
+    ``options`` is then a load error, not silently ignored)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+
+class Arm(_NoOptions):
     """Arm the robot (hardware holds its present pose), then enter the
     robot's initial state."""
 
@@ -42,7 +50,7 @@ class Arm(Command):
         return None
 
 
-class Disarm(Command):
+class Disarm(_NoOptions):
     """Disarm the robot: every disarm hook, torque off; ends in ``disarmed``
     (or fails with ``safety_error`` when a disarm could not be confirmed)."""
 
@@ -69,14 +77,14 @@ class SetState(Command):
         return Ok({"state": self.to}, next_state=self.to)
 
 
-class Noop(Command):
+class Noop(_NoOptions):
     """Do nothing and succeed (for tests, benchmarks and health checks)."""
 
     async def handle_command(self, goal: dict[str, Any], ctx: Context) -> Result | None:
         return Ok(None)
 
 
-class Wait(Command):
+class Wait(_NoOptions):
     """Sleep for ``seconds``, then succeed (for tests and demos)."""
 
     arguments: ClassVar[Mapping[str, ArgumentSpec]] = {

@@ -20,11 +20,14 @@ from __future__ import annotations
 
 import asyncio
 import selectors
-from collections.abc import Coroutine, Mapping
+from collections.abc import AsyncIterator, Coroutine, Mapping
+from contextlib import asynccontextmanager
 from typing import Any, TypeVar
 
 from bbd.command import JointSample
+from bbd.pubsub import Message, Subscription
 from bbd.robot import Robot
+from bbd.runtime import Runtime
 from bbd.safety import Safety
 
 T = TypeVar("T")
@@ -221,4 +224,54 @@ class FakeActuation:
         safety.register(name, disarm=self.disarm, arm=self.arm, timeout=timeout)
 
 
-__all__ = ["FakeActuation", "FakeTimeLoop", "new_loop", "run"]
+@asynccontextmanager
+async def started_runtime(robot: Robot, *, armed: bool = False, speed: float = 1.0,
+                          **kwargs: Any) -> AsyncIterator[tuple[Runtime, FakeActuation]]:
+    """A started Runtime whose hardware is a FakeActuation; shut down on exit.
+
+    Example::
+
+        async with started_runtime(robot, armed=True) as (runtime, act):
+            outcome = await runtime.wait(await runtime.execute("home"))
+    """
+    act = FakeActuation(robot, speed=speed)
+    runtime = Runtime(robot, actuation=act, **kwargs)
+    act.register(runtime.safety)
+    await runtime.start()
+    if armed:
+        outcome = await runtime.wait(await runtime.execute(_arm_command(robot)))
+        if not outcome.ok:
+            raise RuntimeError(f"could not arm: {outcome}")
+    try:
+        yield runtime, act
+    finally:
+        await runtime.shutdown()
+
+
+def _arm_command(robot: Robot) -> str:
+    from bbd.commands import Arm
+
+    for spec in robot.commands.values():
+        if isinstance(spec.handler, type) and issubclass(spec.handler, Arm):
+            return spec.name
+    raise RuntimeError("the robot has no arm command")
+
+
+def drain(sub: Subscription) -> list[Message]:
+    """Everything queued on `sub`, oldest first, without waiting."""
+    out = []
+    while True:
+        try:
+            out.append(sub.get_nowait())
+        except asyncio.QueueEmpty:
+            return out
+
+
+async def settle(turns: int = 10) -> None:
+    """Let ready callbacks and tasks run a few turns (no time passes)."""
+    for _ in range(turns):
+        await asyncio.sleep(0)
+
+
+__all__ = ["FakeActuation", "FakeTimeLoop", "drain", "new_loop", "run", "settle",
+           "started_runtime"]

@@ -8,6 +8,7 @@ They are deliberately bad: never use them on a real robot.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -71,10 +72,8 @@ class Stubborn(Command):
             except asyncio.CancelledError:
                 if self.ignore == 0:
                     continue
-                try:
+                with contextlib.suppress(asyncio.CancelledError):
                     await asyncio.sleep(self.ignore)
-                except asyncio.CancelledError:
-                    pass
                 return Ok("too late")
 
 
