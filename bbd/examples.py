@@ -1,0 +1,114 @@
+"""Command handlers used by the example robots in ``etc/robots/``.
+
+`Poses` moves through a list of joint-space poses, one after the other: the
+"demo" command of every example robot. It is also a small, complete example
+of a `Command` that moves the robot and stops cleanly when cancelled.
+
+Example (robot file)::
+
+    [commands.demo]
+    handler = "bbd.examples:Poses"
+    category = "motion"
+    cancel = ["motion"]
+    timeout = 30.0
+    [commands.demo.options]
+    tolerance = 0.03
+    velocity = 2.0
+    poses = [{ shoulder_pan = 0.5 }, { shoulder_pan = -0.5 }, { shoulder_pan = 0.0 }]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from bbd.command import Command, Context, Err, Ok, Result
+from bbd.errors import BbdError, ErrorKind
+from bbd.messages import JointState
+
+
+class Poses(Command):
+    """Move through a list of poses in turn; Ok when the last one is reached.
+
+    Options: `poses` (a list of ``{joint: position}`` maps, SI units),
+    `tolerance` (how close counts as reached, default 0.02 rad or m) and
+    `velocity` (profile speed, default each joint's limit). Each pose must be
+    reached before the next one is sent. Cancelled, timed out or disarmed, the
+    robot holds where it is (goals := present positions) rather than running
+    on to the pose it was heading for.
+    """
+
+    def __init__(self, poses: Sequence[Mapping[str, float]], tolerance: float = 0.02,
+                 velocity: float | None = None) -> None:
+        super().__init__(poses=poses, tolerance=tolerance, velocity=velocity)
+        if not isinstance(poses, list | tuple) or not poses:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, "poses must be a non-empty list",
+                           argument="poses", reason="empty")
+        self.poses: list[dict[str, float]] = []
+        for i, pose in enumerate(poses):
+            if not isinstance(pose, Mapping) or not pose:
+                raise BbdError(ErrorKind.INVALID_ARGUMENT, f"poses[{i}] must be a non-empty "
+                               "map of joint -> position", argument="poses", reason="not a map")
+            for joint, value in pose.items():
+                if isinstance(value, bool) or not isinstance(value, int | float) \
+                        or not math.isfinite(value):
+                    raise BbdError(ErrorKind.INVALID_ARGUMENT, f"poses[{i}].{joint}: expected "
+                                   f"a finite number, got {value!r}", argument="poses",
+                                   reason="not a number")
+            self.poses.append({str(k): float(v) for k, v in pose.items()})
+        if not tolerance > 0:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, "tolerance must be positive",
+                           argument="tolerance", reason="not positive")
+        self.tolerance = float(tolerance)
+        self.velocity = float(velocity) if velocity is not None else None
+        self.reached = 0
+        self.ctx: Context | None = None
+        self._targets: dict[str, float] = {}
+
+    async def handle_command(self, goal: dict[str, Any], ctx: Context) -> Result | None:
+        joints = ctx.robot.topology.joints
+        unknown = sorted({j for pose in self.poses for j in pose
+                          if j not in joints or not joints[j].movable})
+        if unknown:
+            return Err(ErrorKind.INVALID_ARGUMENT, f"poses name unknown joint(s): "
+                       f"{', '.join(unknown)}", argument="poses", joints=unknown)
+        self.ctx = ctx
+        # every joint reading is a chance to check progress: no polling timer
+        ctx.subscribe(["sensor"], types=[JointState])
+        self._targets = await ctx.set_positions(self.poses[0], self.velocity)
+        return await self._progress()
+
+    async def handle_info(self, message: Any) -> Result | None:
+        return await self._progress()
+
+    async def _progress(self) -> Result | None:
+        assert self.ctx is not None
+        while self._at(self._targets):
+            self.reached += 1
+            if self.reached == len(self.poses):
+                now = self.ctx.joints
+                return Ok({"poses": self.reached,
+                           "positions": {j: now[j].position for j in self._targets}})
+            self._targets = await self.ctx.set_positions(self.poses[self.reached],
+                                                         self.velocity)
+        return None
+
+    def _at(self, targets: Mapping[str, float]) -> bool:
+        assert self.ctx is not None
+        now = self.ctx.joints
+        return all(j in now and abs(now[j].position - t) <= self.tolerance
+                   for j, t in targets.items())
+
+    def result(self, reason: str) -> Result:
+        """Cancelled, timed out or disarmed: hold where we are (the joints
+        that were moving get their present positions as goals)."""
+        ctx = self.ctx
+        if ctx is not None and self._targets:
+            now = ctx.joints
+            hold = {j: now[j].position for j in self._targets if j in now}
+            with contextlib.suppress(BbdError):  # disarmed meanwhile: nothing to hold
+                ctx.set_positions_nowait(hold)
+        return Err(reason, f"stopped after {self.reached} of {len(self.poses)} poses",
+                   reached=self.reached)

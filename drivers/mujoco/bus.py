@@ -1,0 +1,557 @@
+"""`MujocoBus`: the whole robot simulated in MuJoCo, behind the `Bus` interface.
+
+One `mujoco.MjModel` of the robot (see `drivers.mujoco.mjcf`) and one `MjData`
+that only the bus thread touches. Each bus tick advances `period` seconds of
+simulated time (``period / timestep`` physics steps). The actuators behave
+like position servos:
+
+- torque off: actuator force exactly zero; the arm sags under gravity;
+- torque on: a position servo toward the goal, through a motion profile that
+  moves the servo's setpoint at no more than the profile velocity (the
+  commanded one, else the joint's velocity limit);
+- `disarm` and `emergency_stop` zero the torque before the next physics step.
+
+Clocks (`speed`, `lockstep`):
+
+- real time (``speed=1``): `pace` sleeps to absolute monotonic deadlines, so
+  simulated time does not drift from wall time;
+- ``speed=F``: F times real time (``math.inf``: as fast as the CPU allows);
+- ``lockstep=True``: physics advances only when asked, by `step(ticks)` (a
+  blocking call for threads) or `await advance(ticks)` (for the event loop).
+  Same inputs, same trajectory, bit for bit.
+
+Fault injection (`inject_fault`) lets tests drive the watchdog paths: a stalled
+thread, an exception in the loop, transient read failures, a blocked joint.
+
+How `bbd.hardware` builds it (one bus for the whole robot under ``--sim``)::
+
+    simcfg = robot.simulation or SimulationConfig()
+    bus = MujocoBus("sim", BusConfig(driver="mujoco", rate_hz=simcfg.rate_hz),
+                    resolve_actuators(robot), topology=robot.topology,
+                    simulation=simcfg, robot_dir=Path(robot.source).parent,
+                    speed=1.0, lockstep=False)
+    bus.start(loop, on_state=..., on_fault=..., on_status=...)
+    await bus.ready          # compiles the model on the bus thread
+    await bus.advance(10)    # lockstep only: ten ticks of physics
+    bus.sim_time             # simulated seconds
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future as ThreadFuture
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, TypeVar
+
+import mujoco
+import numpy as np
+
+from bbd.config import BusConfig, SimulationConfig
+from bbd.errors import BbdError, BusFault, ConfigError, ErrorKind
+from bbd.robot import Topology
+from drivers.base import Actuator, Bus, Sample
+from drivers.mujoco.mjcf import SimModel, load_model
+
+log = logging.getLogger("bbd.sim")
+
+T = TypeVar("T")
+
+#: time the motion profile takes to reach its cruise velocity (s): the
+#: acceleration is velocity / ACCEL_TIME, like a servo's profile acceleration
+ACCEL_TIME = 0.05
+
+
+class Fault(StrEnum):
+    """Faults a test can inject into the simulated bus (`MujocoBus.inject_fault`)."""
+
+    #: the bus thread blocks (no heartbeat, no ticks) until `clear_fault` or `stop`
+    STALL = "stall"
+    #: the next tick raises, which ends the bus loop with a fault
+    EXCEPTION = "exception"
+    #: the next `count` reads fail with a transient `BusFault` (lost status packet)
+    TRANSIENT = "transient"
+    #: the joint is locked where it is (an obstacle), until `clear_fault`
+    BLOCK_JOINT = "block_joint"
+
+
+@dataclass
+class _Injected:
+    stall: bool = False
+    exception: bool = False
+    transient: int = 0
+    #: joint -> lock position (None = where it is when the block lands)
+    blocked: dict[str, float | None] | None = None
+    version: int = 0  # bumped on every change of `blocked`
+
+
+class MujocoBus(Bus):
+    """A simulated bus driving every actuator of the robot in one MuJoCo model.
+
+    See the module doc for the clocks, the servo behaviour and how to build it.
+
+    Example (a lockstep test, inside ``asyncio.run``)::
+
+        bus = MujocoBus("sim", BusConfig(driver="mujoco"), actuators,
+                        topology=topology, simulation=SimulationConfig(),
+                        robot_dir=Path("."), lockstep=True)
+        bus.start(asyncio.get_running_loop(), on_state=..., on_fault=...)
+        await bus.ready
+        await bus.arm()
+        bus.set_goals({"shoulder_pan": 0.5})
+        await bus.advance(100)          # one simulated second at 100 Hz
+        bus.snapshot()["shoulder_pan"].position
+    """
+
+    driver = "mujoco"
+
+    def __init__(
+        self,
+        name: str,
+        config: BusConfig,
+        actuators: Sequence[Actuator],
+        *,
+        topology: Topology,
+        simulation: SimulationConfig,
+        robot_dir: Path,
+        speed: float = 1.0,
+        lockstep: bool = False,
+    ) -> None:
+        super().__init__(name, config, actuators)
+        if not speed > 0:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"simulation speed must be > 0, got {speed}",
+                           argument="speed")
+        self.topology = topology
+        self.simulation = simulation
+        self.robot_dir = Path(robot_dir)
+        self.speed = float(speed)
+        self.lockstep = lockstep
+        self.sim: SimModel | None = None
+        self._data: Any = None  # mujoco.MjData; bus thread only
+        self._substeps = 1
+        self._dt = simulation.timestep
+        # per actuator (in self.actuators order), numpy for the per-substep profile
+        n = len(self.actuators)
+        self._qadr = np.zeros(n, dtype=np.int64)
+        self._dadr = np.zeros(n, dtype=np.int64)
+        self._aid = np.zeros(n, dtype=np.int64)
+        self._goal = np.zeros(n)
+        self._vmax = np.full(n, np.inf)
+        self._setpoint = np.zeros(n)
+        self._spvel = np.zeros(n)  # setpoint velocity of the profile
+        self._accel = np.full(n, np.inf)
+        self._gains: tuple[Any, Any] | None = None  # saved gainprm/biasprm rows
+        self._gains_on = False
+        self._row = {a.joint: i for i, a in enumerate(self.actuators)}
+        self._estop = threading.Event()
+        self._fault_lock = threading.Lock()
+        self._injected = _Injected()
+        self._unstall = threading.Event()
+        self._locks: dict[int, float] = {}  # row -> locked qpos (bus thread only)
+        self._locks_version = 0
+        self._sim_time = 0.0
+        self._clock: tuple[float, float] | None = None  # (virtual t0, wall t0)
+        # lockstep bookkeeping, under _cond
+        self._cond = threading.Condition()
+        self._target = 0
+        self._done = 0
+        self._counted = False
+        self._waiters: list[tuple[int, ThreadFuture[float]]] = []
+        self._previous: threading.Thread | None = None
+
+    # ---- what tests and the daemon read ------------------------------------------------
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds since the model was created (written by the bus thread)."""
+        return self._sim_time
+
+    def snapshot(self) -> dict[str, Sample]:
+        """The newest reading handed to the loop (thread-safe copy)."""
+        with self._lock:
+            return dict(self._latest)
+
+    # ---- hooks (bus thread) --------------------------------------------------------------
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_state: Any,
+        on_fault: Any,
+        on_status: Any = None,
+    ) -> None:
+        # A restart must never let two threads touch the one MjData: open() waits
+        # for the previous thread.
+        self._previous = self._thread
+        super().start(loop, on_state, on_fault, on_status)
+
+    def open(self) -> None:
+        prev = self._previous
+        if prev is not None and prev is not threading.current_thread():
+            prev.join(2.0)
+            if prev.is_alive():
+                raise BusFault(self.name, "the previous simulation thread is still running",
+                               fault="busy")
+        if self.sim is None:
+            try:
+                self.sim = load_model(self.topology, self.simulation, self.actuators,
+                                      self.robot_dir)
+            except ConfigError as e:
+                raise BusFault(self.name, e.message, fault="config") from e
+            self._setup_model()
+        if self._data is None:
+            self._data = self._initial_data()
+        self._torque_off()
+        self.torque_on = False
+        self._estop.clear()
+        self._clock = None
+        with self._cond:
+            self._counted = False
+        self.last_beat = time.monotonic()
+
+    def close(self) -> None:
+        # The MjData stays: a restarted bus finds the arm where physics left it.
+        with self._cond:
+            waiters, self._waiters = self._waiters, []
+            self._target = self._done
+        for _, fut in waiters:
+            if not fut.done():
+                fut.set_exception(BusFault(self.name, "simulation stopped", fault="down"))
+
+    def read(self) -> dict[str, Sample]:
+        self._check_faults()
+        d = self._data
+        pos = d.qpos[self._qadr].tolist()
+        vel = d.qvel[self._dadr].tolist()
+        eff = d.actuator_force[self._aid].tolist()
+        return {a.joint: Sample(pos[i], vel[i], eff[i]) for i, a in enumerate(self.actuators)}
+
+    def write(self, goals: Mapping[str, float], velocities: Mapping[str, float | None]) -> None:
+        for joint, value in goals.items():
+            i = self._row[joint]
+            self._goal[i] = value
+            v = velocities.get(joint)
+            limit = self.actuators[i].max_velocity
+            if v is None:
+                v = limit
+            self._vmax[i] = abs(v) if v is not None and v > 0 else math.inf
+            self._accel[i] = self._vmax[i] / ACCEL_TIME
+
+    def torque(self, on: bool) -> None:
+        if on:
+            self._estop.clear()
+            # the servo starts from where the joint is, never from a stale setpoint
+            self._setpoint[:] = self._data.qpos[self._qadr]
+            self._spvel[:] = 0.0
+            self._torque_on()
+        else:
+            self._torque_off()
+
+    def prepare_emergency(self) -> None:
+        self._estop.clear()
+
+    def emergency_stop(self) -> None:
+        """Torque off without the bus thread: a flag the physics honours before
+        its next step, even if the thread is elsewhere."""
+        self._estop.set()
+        self.torque_on = False
+
+    def pace(self, deadline: float) -> float:
+        if self.lockstep:
+            self._await_step()
+            if self._stop.is_set():
+                return deadline
+            self._physics_tick()
+            return deadline
+        self._physics_tick()
+        if math.isinf(self.speed):
+            return deadline
+        if self._clock is None:
+            self._clock = (deadline - self.period, deadline - self.period)
+        v0, w0 = self._clock
+        wall_deadline = w0 + (deadline - v0) / self.speed
+        now = time.monotonic()
+        if wall_deadline > now:
+            time.sleep(wall_deadline - now)
+            now = time.monotonic()
+        return v0 + (now - w0) * self.speed
+
+    # ---- lockstep ------------------------------------------------------------------------
+
+    def step(self, ticks: int = 1, timeout: float | None = 60.0) -> float:
+        """Lockstep: run `ticks` bus ticks (physics, then write and read) and
+        return the simulated time. Blocking and thread-safe; never call it on
+        the event loop (use `advance`).
+
+        Example::
+
+            bus.set_goals({"gripper": 1.0}); bus.step(50)
+        """
+        return self._request(ticks).result(timeout)
+
+    async def advance(self, ticks: int = 1) -> float:
+        """Lockstep, from the event loop: `ticks` bus ticks; returns sim time.
+
+        Example::
+
+            await bus.advance(100)
+        """
+        return await asyncio.wrap_future(self._request(ticks))
+
+    def _request(self, ticks: int) -> ThreadFuture[float]:
+        if not self.lockstep:
+            raise BbdError(ErrorKind.INVALID_PARAMS, "the simulation is not in lockstep mode")
+        if ticks < 0:
+            raise BbdError(ErrorKind.INVALID_PARAMS, f"ticks must be >= 0, got {ticks}")
+        fut: ThreadFuture[float] = ThreadFuture()
+        if not self.alive():
+            fut.set_exception(BusFault(self.name, "simulation is not running", fault="down"))
+            return fut
+        with self._cond:
+            self._target = max(self._target, self._done) + ticks
+            if ticks == 0:
+                fut.set_result(self._sim_time)
+            else:
+                self._waiters.append((self._target, fut))
+            self._cond.notify_all()
+        return fut
+
+    def _await_step(self) -> None:
+        """Between lockstep ticks: report the finished tick, then wait for the
+        next one while answering queued operations and beating the heartbeat
+        (an idle lockstep simulation is alive, not stalled)."""
+        with self._cond:
+            if self._counted:
+                self._done += 1
+                still: list[tuple[int, ThreadFuture[float]]] = []
+                for target, fut in self._waiters:
+                    if target <= self._done:
+                        if not fut.done():
+                            fut.set_result(self._sim_time)
+                    else:
+                        still.append((target, fut))
+                self._waiters = still
+            self._counted = True
+        while True:
+            with self._cond:
+                if self._target > self._done or self._stop.is_set():
+                    return
+                if self._ops.empty():
+                    self._cond.wait(self.period)
+            self.last_beat = time.monotonic()
+            self._check_faults(reads=False)
+            self._run_ops()
+
+    def _run_ops(self) -> None:
+        while True:
+            try:
+                fn, fut = self._ops.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn())
+                except BaseException as e:
+                    fut.set_exception(e)
+
+    async def call(self, fn: Callable[[], T], timeout: float | None = 5.0) -> T:
+        """As `Bus.call`, and wakes an idle lockstep thread so the operation
+        runs without waiting for a step."""
+        fut: ThreadFuture[T] = ThreadFuture()
+        if not self.alive():
+            raise BusFault(self.name, "bus thread is not running", fault="down")
+        self._ops.put((fn, fut))
+        with self._cond:
+            self._cond.notify_all()
+        return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._unstall.set()
+        with self._cond:
+            self._cond.notify_all()
+        super().stop(timeout)
+
+    # ---- faults --------------------------------------------------------------------------
+
+    def inject_fault(self, fault: Fault | str, *, joint: str | None = None,
+                     count: int = 1, position: float | None = None) -> None:
+        """Make the simulation misbehave (tests of the watchdog and of timeouts).
+
+        - ``"stall"``: the bus thread blocks until `clear_fault("stall")` or `stop`;
+        - ``"exception"``: the next tick raises (the loop ends with a fault);
+        - ``"transient"``: the next `count` reads fail with a transient fault;
+        - ``"block_joint"``: `joint` is locked at `position` (default: where it is).
+
+        Example::
+
+            bus.inject_fault("block_joint", joint="elbow_flex")
+            bus.inject_fault(Fault.STALL)
+        """
+        kind = Fault(fault)
+        with self._fault_lock:
+            if kind is Fault.STALL:
+                self._unstall.clear()
+                self._injected.stall = True
+            elif kind is Fault.EXCEPTION:
+                self._injected.exception = True
+            elif kind is Fault.TRANSIENT:
+                self._injected.transient += count
+            else:
+                if joint not in self._row:
+                    raise BbdError(ErrorKind.INVALID_ARGUMENT,
+                                   f"no actuated joint {joint!r} on bus {self.name}",
+                                   argument="joint")
+                blocked = dict(self._injected.blocked or {})
+                blocked[joint] = position
+                self._injected.blocked = blocked
+                self._injected.version += 1
+        with self._cond:
+            self._cond.notify_all()
+
+    def clear_fault(self, fault: Fault | str | None = None) -> None:
+        """Undo `inject_fault` (one kind, or all)."""
+        kinds = [Fault(fault)] if fault is not None else list(Fault)
+        with self._fault_lock:
+            for kind in kinds:
+                if kind is Fault.STALL:
+                    self._injected.stall = False
+                    self._unstall.set()
+                elif kind is Fault.EXCEPTION:
+                    self._injected.exception = False
+                elif kind is Fault.TRANSIENT:
+                    self._injected.transient = 0
+                else:
+                    self._injected.blocked = {}
+                    self._injected.version += 1
+
+    def _check_faults(self, reads: bool = True) -> None:
+        """Act on injected faults; `reads` is False between lockstep ticks,
+        where only a stall or an exception can happen (no read to fail)."""
+        with self._fault_lock:
+            stall = self._injected.stall
+            boom, self._injected.exception = self._injected.exception, False
+            transient = reads and self._injected.transient > 0
+            if transient:
+                self._injected.transient -= 1
+        if stall:
+            while not self._stop.is_set() and not self._unstall.wait(0.02):
+                pass  # wedged on purpose: no heartbeat
+            with self._fault_lock:
+                self._injected.stall = False
+        if boom:
+            raise RuntimeError("injected fault: exception in the simulation loop")
+        if transient:
+            raise BusFault(self.name, "injected fault: lost status", device="sim",
+                           fault="timeout", transient=True)
+
+    # ---- physics (bus thread) ------------------------------------------------------------
+
+    def _setup_model(self) -> None:
+        assert self.sim is not None
+        m = self.sim.model
+        for i, act in enumerate(self.actuators):
+            idx = self.sim.index[act.joint]
+            self._qadr[i], self._dadr[i], self._aid[i] = idx.qpos, idx.dof, idx.actuator
+        self._gains = (m.actuator_gainprm[self._aid].copy(), m.actuator_biasprm[self._aid].copy())
+        requested = float(m.opt.timestep)
+        self._substeps = max(1, math.ceil(self.period / requested - 1e-9))
+        self._dt = self.period / self._substeps
+        if abs(self._dt - requested) > 1e-12:
+            # a tick must be a whole number of steps or simulated time drifts from
+            # the wall clock; never a longer step than asked (stability)
+            log.warning("simulation: timestep %.6f s does not divide the bus period %.6f s; "
+                        "using %.6f s", requested, self.period, self._dt)
+            m.opt.timestep = self._dt
+
+    def _initial_data(self) -> Any:
+        assert self.sim is not None
+        m = self.sim.model
+        d = mujoco.MjData(m)
+        for i, act in enumerate(self.actuators):
+            joint = self.topology.joints.get(act.joint)
+            home = float(getattr(joint, "home", 0.0) or 0.0)
+            d.qpos[self._qadr[i]] = act.clamp(home)
+        mujoco.mj_forward(m, d)
+        self._setpoint[:] = d.qpos[self._qadr]
+        self._goal[:] = self._setpoint
+        self._sim_time = float(d.time)
+        return d
+
+    def _torque_on(self) -> None:
+        assert self.sim is not None and self._gains is not None
+        m = self.sim.model
+        m.actuator_gainprm[self._aid] = self._gains[0]
+        m.actuator_biasprm[self._aid] = self._gains[1]
+        self._gains_on = True
+
+    def _torque_off(self) -> None:
+        # A position actuator's force is gain*ctrl + bias(q, qdot): zero both
+        # and the force is exactly zero, whatever ctrl holds.
+        assert self.sim is not None
+        m = self.sim.model
+        m.actuator_gainprm[self._aid] = 0.0
+        m.actuator_biasprm[self._aid] = 0.0
+        self._gains_on = False
+
+    def _apply_blocks(self) -> None:
+        with self._fault_lock:
+            if self._injected.version == self._locks_version:
+                return
+            blocked = dict(self._injected.blocked or {})
+            self._locks_version = self._injected.version
+        d = self._data
+        locks: dict[int, float] = {}
+        for joint, position in blocked.items():
+            row = self._row[joint]
+            if position is not None:
+                locks[row] = position
+            else:  # an existing lock stays put; a new one holds the joint where it is
+                locks[row] = self._locks.get(row, float(d.qpos[self._qadr[row]]))
+        self._locks = locks
+
+    def _profile_step(self) -> None:
+        """Advance every servo setpoint one physics step along a trapezoidal
+        profile: accelerate at `_accel`, cruise at `_vmax`, brake so as to stop
+        on the goal (what a servo's profile velocity/acceleration do)."""
+        dt = self._dt
+        err = self._goal - self._setpoint
+        with np.errstate(invalid="ignore"):
+            braking = np.sqrt(2.0 * self._accel * np.abs(err))
+        wanted = np.sign(err) * np.minimum(self._vmax, braking)
+        dv = self._accel * dt
+        self._spvel += np.clip(wanted - self._spvel, -dv, dv)
+        move = self._spvel * dt
+        arrive = (np.abs(err) <= np.abs(move) + 1e-12) | np.isinf(self._vmax)
+        self._setpoint += np.where(arrive, err, move)
+        self._spvel[arrive] = 0.0
+
+    def _physics_tick(self) -> None:
+        assert self.sim is not None
+        m, d = self.sim.model, self._data
+        self._apply_blocks()
+        locks = self._locks
+        for _ in range(self._substeps):
+            if self._estop.is_set() and self._gains_on:
+                self._torque_off()
+            if self._gains_on:
+                self._profile_step()
+            else:
+                # limp: the setpoint follows the joint, so arming starts from here
+                self._setpoint[:] = d.qpos[self._qadr]
+                self._spvel[:] = 0.0
+            d.ctrl[self._aid] = self._setpoint
+            mujoco.mj_step(m, d)
+            for row, q in locks.items():
+                d.qpos[self._qadr[row]] = q
+                d.qvel[self._dadr[row]] = 0.0
+        if locks:
+            mujoco.mj_forward(m, d)  # readings consistent with the clamped joints
+        self._sim_time = float(d.time)

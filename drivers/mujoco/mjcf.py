@@ -1,0 +1,456 @@
+"""The MuJoCo model of a robot: generated from its topology, or loaded from
+the robot file's ``[simulation] mjcf`` and matched to its actuators by name.
+
+The generated model is plain MJCF text, so ``bbd --export-mjcf FILE`` writes
+exactly what the simulation runs and MuJoCo's viewer can open it:
+
+- one body per link (the root welded to the world), placed at its parent
+  joint's origin; hinge (revolute, continuous) or slide (prismatic) joints with
+  their ranges, damping, friction loss and armature;
+- inertials from the robot file; a link that moves but has none gets a small
+  default (logged as a warning, since the arm will not sag like the real one);
+- the link's visual and collision shapes when given, otherwise a visual-only
+  capsule "bone" from the link origin to each child joint, so the viewer shows
+  the chain;
+- one `<position>` actuator per bbd actuator: kp/kv from the actuator config,
+  else ``[simulation]`` kp/kv; forcerange from the joint's effort limit;
+- gravity, the implicit-fast integrator and a floor.
+
+Servo models the simulation knows (`SERVO_MODELS`) supply what a robot file
+does not say: the reflected rotor inertia (armature) and gearbox friction.
+
+Example::
+
+    xml = export_mjcf(robot.topology, robot.simulation, actuators)
+    sim = load_model(robot.topology, robot.simulation, actuators, robot_dir)
+    sim.model.nu            # one actuator per bbd actuator
+    sim.index["shoulder_pan"].qpos   # address in MjData.qpos
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from bbd.config import SimulationConfig
+from bbd.errors import ConfigError
+from bbd.robot import Geometry, GeometryKind, Inertial, Joint, JointType, Topology
+from drivers.base import Actuator
+
+log = logging.getLogger("bbd.sim")
+
+
+@dataclass(frozen=True)
+class ServoModel:
+    """Simulation parameters of a servo model that a robot file does not carry.
+
+    `armature` is the rotor inertia reflected through the gearbox (kg·m²),
+    `damping` viscous friction (N·m·s/rad), `frictionloss` Coulomb friction
+    (N·m). Used for a joint whose robot file leaves damping/friction at 0.
+    """
+
+    armature: float
+    damping: float
+    frictionloss: float
+
+
+#: Known servo models (lower-case `model` of an actuator). sts3215 values are
+#: those of the official SO-101 MJCF; the Dynamixel and hobby-servo values are
+#: estimates from the gear ratios and datasheet stall torques.
+SERVO_MODELS: dict[str, ServoModel] = {
+    "sts3215": ServoModel(armature=0.028, damping=0.60, frictionloss=0.052),
+    "xm430-w350": ServoModel(armature=0.020, damping=0.30, frictionloss=0.05),
+    "xl430-w250": ServoModel(armature=0.008, damping=0.15, frictionloss=0.03),
+    "sg90": ServoModel(armature=0.001, damping=0.02, frictionloss=0.005),
+    "mg90s": ServoModel(armature=0.0015, damping=0.03, frictionloss=0.008),
+}
+#: Used for an actuator whose model is unknown or empty.
+DEFAULT_SERVO = ServoModel(armature=0.01, damping=0.1, frictionloss=0.01)
+
+#: Default inertial of a moving link the robot file gives none: a 50 g,
+#: 3 cm sphere at the link origin.
+DEFAULT_MASS = 0.05
+DEFAULT_INERTIA = 2.0 / 5.0 * DEFAULT_MASS * 0.03**2
+
+BONE_RADIUS = 0.012
+BONE_RGBA = "0.95 0.75 0.2 1"
+
+
+@dataclass(frozen=True)
+class JointIndex:
+    """Where one actuated joint lives in the compiled model."""
+
+    joint: str
+    qpos: int  # address in qpos
+    dof: int  # address in qvel / qfrc
+    actuator: int  # actuator id
+
+
+@dataclass
+class SimModel:
+    """A compiled model and the addresses of every bbd actuator's joint."""
+
+    model: Any  # mujoco.MjModel (untyped module)
+    index: dict[str, JointIndex]  # keyed by joint name
+    xml: str
+    source: str  # "generated" or the mjcf path
+
+
+def _fmt(values: Sequence[float]) -> str:
+    return " ".join(f"{float(v):.9g}" for v in values)
+
+
+def rpy_to_quat(rpy: Sequence[float]) -> tuple[float, float, float, float]:
+    """URDF roll-pitch-yaw (fixed axes X, Y, Z) as a MuJoCo quaternion (w, x, y, z).
+
+    Example::
+
+        rpy_to_quat((0, 0, math.pi / 2))   # (0.7071, 0, 0, 0.7071)
+    """
+    r, p, y = (float(v) / 2.0 for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), \
+        math.cos(y), math.sin(y)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
+    r, p, y = (float(v) for v in rpy)
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    out: np.ndarray = rz @ ry @ rx
+    return out
+
+
+def _place(el: ET.Element, xyz: Sequence[float], rpy: Sequence[float]) -> None:
+    if any(abs(v) > 0 for v in xyz):
+        el.set("pos", _fmt(xyz))
+    if any(abs(v) > 0 for v in rpy):
+        el.set("quat", _fmt(rpy_to_quat(rpy)))
+
+
+def _inertial(parent: ET.Element, inertial: Inertial) -> None:
+    ixx, iyy, izz, ixy, ixz, iyz = inertial.inertia
+    tensor = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]], dtype=float)
+    if any(abs(v) > 0 for v in inertial.origin.rpy):
+        # MJCF takes no rotation with fullinertia: express the tensor in the body frame.
+        rot = _rpy_matrix(inertial.origin.rpy)
+        tensor = rot @ tensor @ rot.T
+    el = ET.SubElement(parent, "inertial")
+    el.set("pos", _fmt(inertial.origin.xyz))
+    el.set("mass", f"{max(inertial.mass, 1e-9):.9g}")
+    el.set("fullinertia", _fmt((tensor[0, 0], tensor[1, 1], tensor[2, 2],
+                                tensor[0, 1], tensor[0, 2], tensor[1, 2])))
+
+
+def _geom(parent: ET.Element, name: str, geo: Geometry, *, collision: bool,
+          assets: ET.Element, robot_dir: Path | None) -> None:
+    el = ET.SubElement(parent, "geom", name=name)
+    size = [float(s) for s in geo.size]
+    if geo.kind is GeometryKind.BOX:
+        el.set("type", "box")
+        el.set("size", _fmt([s / 2.0 for s in (size + [0.02] * 3)[:3]]))  # full -> half extents
+    elif geo.kind is GeometryKind.CYLINDER:
+        radius, length = ([*size, 0.02, 0.05])[:2]
+        el.set("type", "cylinder")
+        el.set("size", _fmt((radius, length / 2.0)))
+    elif geo.kind is GeometryKind.SPHERE:
+        el.set("type", "sphere")
+        el.set("size", _fmt((size or [0.02])[:1]))
+    else:
+        if not geo.mesh:
+            raise ConfigError("", f"links.{parent.get('name')}", "a mesh shape needs `mesh`")
+        mesh_name = f"{name}_mesh"
+        mesh_file = Path(geo.mesh)
+        if robot_dir is not None and not mesh_file.is_absolute():
+            mesh_file = robot_dir / mesh_file
+        mesh = ET.SubElement(assets, "mesh", name=mesh_name, file=str(mesh_file))
+        if len(size) == 3:
+            mesh.set("scale", _fmt(size))
+        el.set("type", "mesh")
+        el.set("mesh", mesh_name)
+    _place(el, geo.origin.xyz, geo.origin.rpy)
+    if geo.rgba is not None:
+        el.set("rgba", _fmt(geo.rgba))
+    if collision:
+        el.set("class", "collision")
+    else:
+        el.set("class", "visual")
+
+
+def _servo_for(actuator: Actuator | None) -> ServoModel:
+    if actuator is None:
+        return DEFAULT_SERVO
+    return SERVO_MODELS.get(actuator.config.model.lower(), DEFAULT_SERVO)
+
+
+def generate_mjcf(
+    topology: Topology,
+    simulation: SimulationConfig,
+    actuators: Sequence[Actuator],
+    *,
+    name: str = "robot",
+    robot_dir: Path | None = None,
+) -> str:
+    """MJCF text of the robot generated from its topology (see the module doc).
+
+    Raises `ConfigError` for a topology MuJoCo cannot represent (an actuator on
+    a fixed or unknown joint).
+
+    Example::
+
+        xml = generate_mjcf(topology, SimulationConfig(), actuators, name="so101")
+        model = mujoco.MjModel.from_xml_string(xml)
+    """
+    by_joint = {a.joint: a for a in actuators}
+    for act in actuators:
+        joint = topology.joints.get(act.joint)
+        if joint is None:
+            raise ConfigError("", f"actuators.{act.name}.joint",
+                              f"unknown joint {act.joint!r}")
+        if not joint.movable:
+            raise ConfigError("", f"actuators.{act.name}.joint",
+                              f"joint {act.joint!r} is fixed; it cannot be actuated")
+
+    root = ET.Element("mujoco", model=name)
+    ET.SubElement(root, "compiler", angle="radian", autolimits="true",
+                  inertiafromgeom="false", balanceinertia="true")
+    ET.SubElement(root, "option", timestep=f"{simulation.timestep:.9g}",
+                  integrator="implicitfast", gravity="0 0 -9.81")
+    default = ET.SubElement(root, "default")
+    vis = ET.SubElement(default, "default", {"class": "visual"})
+    ET.SubElement(vis, "geom", contype="0", conaffinity="0", group="1", rgba=BONE_RGBA)
+    col = ET.SubElement(default, "default", {"class": "collision"})
+    ET.SubElement(col, "geom", contype="1", conaffinity="1", group="3",
+                  rgba="0.5 0.5 0.6 0.4")
+    assets = ET.SubElement(root, "asset")
+    ET.SubElement(assets, "texture", name="grid", type="2d", builtin="checker",
+                  rgb1=".2 .3 .4", rgb2=".1 .15 .2", width="256", height="256")
+    ET.SubElement(assets, "material", name="grid", texture="grid", texrepeat="8 8",
+                  reflectance=".1")
+    world = ET.SubElement(root, "worldbody")
+    ET.SubElement(world, "light", name="top", pos="0 0 1.5", dir="0 0 -1",
+                  directional="false")
+    ET.SubElement(world, "geom", name="floor", type="plane", size="1 1 0.05",
+                  material="grid", contype="1", conaffinity="1")
+
+    missing_inertial: list[str] = []
+    parent_joint = {j.child: j for j in topology.joints.values()}
+
+    def moves(link: str) -> bool:
+        j = parent_joint.get(link)
+        return j is not None and j.movable
+
+    def add_link(parent_el: ET.Element, link_name: str, via: Joint | None) -> None:
+        body = ET.SubElement(parent_el, "body", name=link_name)
+        if via is not None:
+            _place(body, via.origin.xyz, via.origin.rpy)
+            if via.movable:
+                _joint(body, via, by_joint.get(via.name))
+        link = topology.links.get(link_name)
+        if link is not None and link.inertial is not None:
+            _inertial(body, link.inertial)
+        elif moves(link_name):
+            missing_inertial.append(link_name)
+            ET.SubElement(body, "inertial", pos="0 0 0", mass=f"{DEFAULT_MASS:.9g}",
+                          diaginertia=_fmt([DEFAULT_INERTIA] * 3))
+        kids = topology.child_joints(link_name)
+        if link is not None and link.visual is not None:
+            _geom(body, f"{link_name}_visual", link.visual, collision=False,
+                  assets=assets, robot_dir=robot_dir)
+        else:
+            bones = 0
+            for kid in kids:
+                end = kid.origin.xyz
+                if math.dist(end, (0.0, 0.0, 0.0)) > 1e-6:
+                    ET.SubElement(body, "geom", {"class": "visual"},
+                                  name=f"{link_name}_bone{bones}", type="capsule",
+                                  size=f"{BONE_RADIUS:.9g}", fromto=_fmt((0.0, 0.0, 0.0, *end)))
+                    bones += 1
+            if bones == 0:
+                ET.SubElement(body, "geom", {"class": "visual"}, name=f"{link_name}_bone",
+                              type="sphere", size=f"{BONE_RADIUS * 1.2:.9g}")
+        if link is not None and link.collision is not None:
+            _geom(body, f"{link_name}_collision", link.collision, collision=True,
+                  assets=assets, robot_dir=robot_dir)
+        for kid in kids:
+            add_link(body, kid.child, kid)
+
+    add_link(world, topology.root, None)
+    if missing_inertial:
+        log.warning("simulation: no inertial for moving link(s) %s; using %.3f kg each "
+                    "(add [links.<name>] mass/com/inertia for realistic dynamics)",
+                    ", ".join(missing_inertial), DEFAULT_MASS)
+
+    actuator_el = ET.SubElement(root, "actuator")
+    for act in actuators:
+        joint = topology.joints[act.joint]
+        kp = act.config.kp if act.config.kp is not None else simulation.kp
+        kv = act.config.kv if act.config.kv is not None else simulation.kv
+        el = ET.SubElement(actuator_el, "position", name=act.name, joint=act.joint,
+                           kp=f"{kp:.9g}", kv=f"{kv:.9g}")
+        if _limited(joint):
+            el.set("ctrlrange", _fmt((joint.limit.lower or 0.0, joint.limit.upper or 0.0)))
+        if joint.limit.effort is not None and joint.limit.effort > 0:
+            el.set("forcerange", _fmt((-joint.limit.effort, joint.limit.effort)))
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _limited(joint: Joint) -> bool:
+    return (joint.type is not JointType.CONTINUOUS and joint.limit.lower is not None
+            and joint.limit.upper is not None)
+
+
+def _joint(body: ET.Element, joint: Joint, actuator: Actuator | None) -> None:
+    servo = _servo_for(actuator)
+    kind = "slide" if joint.type is JointType.PRISMATIC else "hinge"
+    el = ET.SubElement(body, "joint", name=joint.name, type=kind, axis=_fmt(joint.axis))
+    if _limited(joint):
+        el.set("range", _fmt((joint.limit.lower or 0.0, joint.limit.upper or 0.0)))
+    else:
+        el.set("limited", "false")
+    el.set("damping", f"{joint.damping or servo.damping:.9g}")
+    el.set("frictionloss", f"{joint.friction or servo.frictionloss:.9g}")
+    el.set("armature", f"{servo.armature:.9g}")
+
+
+def _mjcf_path(simulation: SimulationConfig, robot_dir: Path | None) -> Path | None:
+    if not simulation.mjcf:
+        return None
+    path = Path(simulation.mjcf)
+    if not path.is_absolute() and robot_dir is not None:
+        path = robot_dir / path
+    return path
+
+
+def _spec_from_file(
+    path: Path, simulation: SimulationConfig, actuators: Sequence[Actuator]
+) -> Any:
+    """Load a given MJCF and make sure every bbd actuator's joint has a position
+    actuator (added with the configured gains when the file has none)."""
+    if not path.is_file():
+        raise ConfigError(str(path), "simulation.mjcf", "no such file")
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as e:  # mujoco raises ValueError("XML Error: ...")
+        raise ConfigError(str(path), "simulation.mjcf", f"MuJoCo cannot load it: {e}") from e
+    joint_names = {j.name for j in spec.joints}
+    missing = [a.joint for a in actuators if a.joint not in joint_names]
+    if missing:
+        raise ConfigError(
+            str(path), "simulation.mjcf",
+            f"joint(s) {', '.join(missing)} of the robot file are not in the model; "
+            f"its joints: {', '.join(sorted(n for n in joint_names if n)) or 'none'}")
+    driven = {a.target for a in spec.actuators if a.trntype == mujoco.mjtTrn.mjTRN_JOINT}
+    for act in actuators:
+        if act.joint in driven:
+            continue
+        kp = act.config.kp if act.config.kp is not None else simulation.kp
+        kv = act.config.kv if act.config.kv is not None else simulation.kv
+        new = spec.add_actuator(name=f"bbd_{act.name}", target=act.joint,
+                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        new.set_to_position(kp=kp, kv=kv)
+        if math.isfinite(act.lower) and math.isfinite(act.upper):
+            new.ctrlrange = [act.lower, act.upper]
+            new.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        if act.max_effort:
+            new.forcerange = [-act.max_effort, act.max_effort]
+            new.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    return spec
+
+
+def export_mjcf(
+    topology: Topology,
+    simulation: SimulationConfig,
+    actuators: Sequence[Actuator],
+    *,
+    robot_dir: Path | None = None,
+    name: str = "robot",
+) -> str:
+    """The MJCF the simulation runs, as text (for ``bbd --export-mjcf FILE``):
+    the generated model, or the given ``[simulation] mjcf`` with any actuators
+    bbd added.
+
+    Example::
+
+        Path("so101.xml").write_text(export_mjcf(topology, sim, actuators))
+    """
+    path = _mjcf_path(simulation, robot_dir)
+    if path is None:
+        return generate_mjcf(topology, simulation, actuators, name=name, robot_dir=robot_dir)
+    spec = _spec_from_file(path, simulation, actuators)
+    spec.compile()
+    return str(spec.to_xml())
+
+
+def load_model(
+    topology: Topology,
+    simulation: SimulationConfig,
+    actuators: Sequence[Actuator],
+    robot_dir: Path | None = None,
+    *,
+    name: str = "robot",
+) -> SimModel:
+    """Compile the robot's model and index every actuator's joint.
+
+    Raises `ConfigError` naming what does not match (joints missing from a
+    given MJCF, an actuator that is not a position servo, a bad model).
+
+    Example::
+
+        sim = load_model(topology, SimulationConfig(), actuators)
+        data = mujoco.MjData(sim.model)
+    """
+    path = _mjcf_path(simulation, robot_dir)
+    if path is None:
+        xml = generate_mjcf(topology, simulation, actuators, name=name, robot_dir=robot_dir)
+        try:
+            model = mujoco.MjModel.from_xml_string(xml)
+        except Exception as e:
+            raise ConfigError("", "simulation", f"generated model does not compile: {e}") from e
+        source = "generated"
+    else:
+        spec = _spec_from_file(path, simulation, actuators)
+        try:
+            model = spec.compile()
+        except Exception as e:
+            raise ConfigError(str(path), "simulation.mjcf", f"does not compile: {e}") from e
+        xml = ""  # to_xml is costly for big meshes; export_mjcf produces it on demand
+        source = str(path)
+    return SimModel(model=model, index=_index(model, actuators, source), xml=xml, source=source)
+
+
+def _index(model: Any, actuators: Sequence[Actuator], source: str) -> dict[str, JointIndex]:
+    by_joint: dict[int, int] = {}
+    for i in range(model.nu):
+        if model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT:
+            by_joint.setdefault(int(model.actuator_trnid[i, 0]), i)
+    index: dict[str, JointIndex] = {}
+    for act in actuators:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, act.joint)
+        aid = by_joint.get(jid, -1)
+        if jid < 0 or aid < 0:
+            raise ConfigError(source, f"actuators.{act.name}", f"joint {act.joint!r} has no "
+                              "actuator in the model")
+        # A servo emulation needs an affine-bias position actuator: force = kp*(ctrl-q) - kv*qd.
+        if not (model.actuator_biastype[aid] == mujoco.mjtBias.mjBIAS_AFFINE
+                and model.actuator_biasprm[aid, 1] < 0):
+            raise ConfigError(source, f"actuators.{act.name}", f"the model's actuator on joint "
+                              f"{act.joint!r} is not a position servo")
+        index[act.joint] = JointIndex(joint=act.joint, qpos=int(model.jnt_qposadr[jid]),
+                                      dof=int(model.jnt_dofadr[jid]), actuator=aid)
+    return index
