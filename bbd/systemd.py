@@ -1,4 +1,4 @@
-"""systemd integration: sd_notify, the watchdog, socket activation, journald.
+"""systemd integration: sd_notify, the watchdog, socket activation.
 
 Everything here is a no-op off systemd: a `Notifier` built from an environment
 without ``NOTIFY_SOCKET`` is disabled and its methods return ``False``;
@@ -34,12 +34,10 @@ import logging
 import os
 import socket
 import stat
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, MutableMapping
 from enum import StrEnum
-from typing import TextIO
 
 from bbd.errors import BbdError, ErrorKind
 
@@ -516,74 +514,3 @@ def listen_fds(
         server = await asyncio.start_unix_server(handle, sock=socks[0]) if socks else ...
     """
     return [sock for _name, sock in listen_fds_with_names(environ, unset)]
-
-
-# --- journald ------------------------------------------------------------------
-
-
-_SYSLOG_PRIORITY = (
-    (logging.CRITICAL, 2),
-    (logging.ERROR, 3),
-    (logging.WARNING, 4),
-    (logging.INFO, 6),
-)
-
-
-def syslog_priority(levelno: int) -> int:
-    """The syslog priority journald stores for a Python log level.
-
-    Example::
-
-        syslog_priority(logging.WARNING)   # 4
-    """
-    for threshold, prio in _SYSLOG_PRIORITY:
-        if levelno >= threshold:
-            return prio
-    return 7
-
-
-def stderr_is_journal(
-    environ: Mapping[str, str] | None = None, stream: TextIO | None = None
-) -> bool:
-    """True if `stream` (default stderr) is connected to journald.
-
-    systemd sets ``JOURNAL_STREAM=<dev>:<inode>`` of the stream it connects;
-    comparing it with fstat tells the journal from a terminal or a redirect
-    that merely inherited the variable.
-
-    Example::
-
-        if stderr_is_journal():
-            handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
-    """
-    env = os.environ if environ is None else environ
-    value = env.get("JOURNAL_STREAM", "")
-    dev, _, ino = value.partition(":")
-    if not dev or not ino:
-        return False
-    target = sys.stderr if stream is None else stream
-    try:
-        st = os.fstat(target.fileno())
-        return (st.st_dev, st.st_ino) == (int(dev), int(ino))
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-class JournalFormatter(logging.Formatter):
-    """Prefixes each line with ``<priority>`` so journald records the level.
-
-    journald parses the prefix (``SyslogLevelPrefix=yes``, the default), so
-    ``journalctl -p warning -u bbd`` works; every line of a multi-line record
-    (a traceback) is prefixed, or the continuation lines would be stored at
-    the unit's default level.
-
-    Example::
-
-        handler = logging.StreamHandler()
-        handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
-    """
-
-    def format(self, record: logging.LogRecord) -> str:
-        text = super().format(record)
-        prefix = f"<{syslog_priority(record.levelno)}>"
-        return "\n".join(prefix + line for line in text.splitlines() or [""])
