@@ -68,13 +68,20 @@ class Harness:
     async def until(self, cond: Callable[[], object], timeout: float = 3.0,
                     what: str = "condition") -> None:
         deadline = time.monotonic() + timeout
-        while not cond():
+        while not _holds(cond):
             if time.monotonic() > deadline:
                 raise AssertionError(f"timed out waiting for {what}")
             await asyncio.sleep(0.005)
 
     async def stop(self) -> None:
         await asyncio.to_thread(self.bus.stop)
+
+
+def _holds(cond: Callable[[], object]) -> bool:
+    try:
+        return bool(cond())
+    except (KeyError, IndexError):  # no reading yet
+        return False
 
 
 @pytest.fixture
@@ -102,13 +109,19 @@ MakeHarness = Callable[..., Harness]
 
 
 @pytest.fixture
-def make_harness(link: PtyLink, actuators: list[Actuator]) -> MakeHarness:
-    """`make_harness(actuators=None, **bus_config)` -> a Harness on the link's port."""
+def make_harness(link: PtyLink, actuators: list[Actuator]) -> Iterator[MakeHarness]:
+    """`make_harness(actuators=None, **bus_config)` -> a Harness on the link's port.
+    Every bus made is stopped at teardown, even when the test failed."""
+    made: list[Harness] = []
 
     def make(acts: list[Actuator] | None = None, **kw: Any) -> Harness:
-        return Harness(FeetechBus("arm", bus_config(link.path, **kw), acts or actuators))
+        h = Harness(FeetechBus("arm", bus_config(link.path, **kw), acts or actuators))
+        made.append(h)
+        return h
 
-    return make
+    yield make
+    for h in made:
+        h.bus.stop()
 
 
 @pytest.fixture

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -177,7 +179,7 @@ def test_sts3215_table_matches_the_datasheet_addresses() -> None:
 
 def test_registers_do_not_overlap() -> None:
     spans = sorted((r.reg.address, r.reg.address + r.reg.size, r.name) for r in Reg)
-    for (_, end, a), (start, _, b) in zip(spans, spans[1:], strict=False):
+    for (_, end, a), (start, _, b) in itertools.pairwise(spans):
         assert end <= start, f"{a} overlaps {b}"
 
 

@@ -1,0 +1,454 @@
+"""The Feetech STS/SCS bus on pyserial: one port, one thread (see `drivers.base`).
+
+Per tick: one sync write of pending goals (acceleration, goal position, goal
+time, goal velocity in one block, so a velocity limit travels with its goal)
+and one sync read of present position, velocity and load. Joint space is
+mapped to ticks by `TickMap` (zero offset, reverse) and clamped to the joint
+limits in ticks before anything is sent. Error bits in any status packet
+(overload, overheat, voltage, ...) end the loop with a `BusFault` naming the
+servo and the bits: the servo has usually cut its own torque by then, so the
+robot must disarm and say why.
+
+The emergency path is a second fd on the same tty, opened at arm time, that
+carries one broadcast torque-off (id 0xFE, write addr 40 = 0); it needs no
+reply and no help from the bus thread.
+
+Example (on the loop)::
+
+    bus = FeetechBus("arm", BusConfig(driver="feetech", port="/dev/ttyUSB0"), actuators)
+    bus.start(loop, on_state=..., on_fault=...)
+    await bus.ready                           # every servo pinged, model checked
+    servos = await bus.call(bus.scan)         # [ServoInfo(id=1, model_number=777, ...)]
+    await bus.arm()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import math
+import os
+import select
+import termios
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+
+import msgspec
+import serial
+
+from bbd.config import BusConfig
+from bbd.errors import BbdError, BusFault, ErrorKind
+from drivers.base import Actuator, Bus, Sample
+from drivers.feetech import codec
+from drivers.feetech.codec import BROADCAST_ID, Corrupt, Packet, StatusError, StreamParser
+from drivers.feetech.table import (
+    GOAL_BLOCK,
+    MODELS_BY_NUMBER,
+    STATE_BLOCK,
+    Model,
+    Reg,
+    model,
+)
+from drivers.mapping import TickMap
+
+log = logging.getLogger("bbd.bus.feetech")
+
+DEFAULT_MODEL = "sts3215"
+#: the broadcast torque-off the emergency path sends (and the wire shows)
+ESTOP_PACKET = codec.write(BROADCAST_ID, Reg.TORQUE_ENABLE.reg.address, b"\x00")
+_MAX_SPEED = 0x7FFF  # 15 magnitude bits in Goal Velocity
+
+
+class ServoInfo(msgspec.Struct, frozen=True, kw_only=True):
+    """What `ping`/`scan` report about one servo (plain data for bbctl)."""
+
+    id: int
+    model_number: int
+    model: str  # "" when the number is not in the table
+    firmware: str  # "major.minor"
+    error: str = "ok"  # StatusError.describe() of the ping's status byte
+
+
+class FeetechBus(Bus):
+    """Feetech STS/SCS servos on one serial port. See the module doc.
+
+    `acceleration` is written with every goal (register units of 100 ticks/s²;
+    0 = the servo's own, unramped).
+    """
+
+    driver = "feetech"
+    acceleration: int = 0
+
+    def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
+        super().__init__(name, config, actuators)
+        self.models: dict[str, Model] = {}
+        self.maps: dict[str, TickMap] = {}
+        seen: dict[int, str] = {}
+        for act in self.actuators:
+            if act.id in seen or not 0 <= act.id <= codec.MAX_ID:
+                raise BbdError(ErrorKind.INVALID_ARGUMENT,
+                               f"bus {name}: servo id {act.id} of {act.name} is "
+                               + (f"also used by {seen[act.id]}" if act.id in seen
+                                  else f"out of range 0..{codec.MAX_ID}"),
+                               bus=name, device=act.id)
+            seen[act.id] = act.name
+            try:
+                m = model(act.config.model or DEFAULT_MODEL)
+            except KeyError as e:
+                raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {name}: {act.name}: {e.args[0]}",
+                               bus=name, device=act.id) from None
+            self.models[act.joint] = m
+            self.maps[act.joint] = _tick_map(act, m)
+        self.ids = [a.id for a in self.actuators]
+        self._joint_by_id = {a.id: a.joint for a in self.actuators}
+        self._sync_read = all(m.sync_read for m in self.models.values())
+        self._serial: serial.Serial | None = None
+        self._parser = StreamParser()
+        self._estop_fd = -1
+        self._estop_lock = threading.Lock()
+        #: the error bits each servo reported last (read from the loop for stats)
+        self.servo_errors: dict[int, StatusError] = {}
+        #: replies that did not belong to the request (late ones, mostly)
+        self.stray_replies = 0
+
+    # ---- hooks ---------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the port, ping every servo, check its model and operating mode,
+        and switch torque off (a (re)started bus is disarmed)."""
+        try:
+            self._serial = serial.Serial(self.config.port, self.config.baudrate, timeout=0,
+                                         write_timeout=0.5, exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise BusFault(self.name, f"cannot open {self.config.port}: {e}",
+                           fault="unplugged") from e
+        with contextlib.suppress(Exception):
+            # USB adapters batch bytes for 16 ms otherwise; a pty refuses (ENOTTY)
+            self._serial.set_low_latency_mode(True)
+        for act in self.actuators:
+            expected = self.models[act.joint]
+            info = self._handshake(act)
+            if info.model_number != expected.number:
+                raise BusFault(self.name,
+                               f"servo {act.id} ({act.name}) is model {info.model_number} "
+                               f"({info.model or 'unknown'}), expected {expected.number} "
+                               f"({expected.name})", device=act.id, fault="model")
+            if expected.signed:
+                mode = self._retry(functools.partial(self._read_reg, act.id, Reg.OPERATING_MODE))
+                if mode != 0:
+                    raise BusFault(self.name, f"servo {act.id} ({act.name}) is in operating "
+                                   f"mode {mode}, not position mode (0)", device=act.id,
+                                   fault="mode")
+        self._set_torque(False)
+        self.torque_on = False
+
+    def close(self) -> None:
+        ser, self._serial = self._serial, None
+        if ser is not None:
+            with contextlib.suppress(Exception):
+                ser.close()
+        with self._estop_lock:
+            fd, self._estop_fd = self._estop_fd, -1
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+    def read(self) -> dict[str, Sample]:
+        address, length = STATE_BLOCK
+        blocks = self._read_block(address, length)
+        out: dict[str, Sample] = {}
+        for act in self.actuators:
+            data, m, tm = blocks[act.id], self.models[act.joint], self.maps[act.joint]
+            pos = m.decode(Reg.PRESENT_POSITION, data[0:2])
+            vel = m.decode(Reg.PRESENT_VELOCITY, data[2:4])
+            load = m.decode(Reg.PRESENT_LOAD, data[4:6])
+            sign = -1.0 if tm.reverse else 1.0
+            out[act.joint] = Sample(tm.to_rad(pos), tm.velocity_to_rad(vel),
+                                    sign * load / 1000.0 * m.stall_torque)
+        return out
+
+    def write(self, goals: Mapping[str, float], velocities: Mapping[str, float | None]) -> None:
+        address, length = GOAL_BLOCK
+        data: dict[int, bytes] = {}
+        for joint, rad in goals.items():
+            act, m = self.by_joint[joint], self.models[joint]
+            data[act.id] = (m.encode(Reg.ACCELERATION, self.acceleration)
+                            + m.encode(Reg.GOAL_POSITION, self.goal_ticks(joint, rad))
+                            + m.encode(Reg.GOAL_TIME, 0)
+                            + m.encode(Reg.GOAL_VELOCITY,
+                                       self.speed_ticks(joint, velocities.get(joint))))
+        if data:
+            self._send(codec.sync_write(address, length, data))
+
+    def torque(self, on: bool) -> None:
+        self._set_torque(on)
+
+    def prepare_emergency(self) -> None:
+        with self._estop_lock:
+            if self._estop_fd < 0:
+                self._estop_fd = self._open_estop_fd()
+
+    def emergency_stop(self) -> None:
+        """Broadcast torque off through the fd opened at arm time (or a fresh
+        one on the same path if that fd is gone). Sent twice: a frame of the
+        bus thread's that was cut mid-way cannot swallow both."""
+        with self._estop_lock:
+            errors: list[str] = []
+            if self._estop_fd >= 0:
+                try:
+                    _send_estop(self._estop_fd)
+                    return
+                except OSError as e:  # the adapter went away since arm time
+                    errors.append(f"armed fd: {e}")
+                    with contextlib.suppress(OSError):
+                        os.close(self._estop_fd)
+                    self._estop_fd = -1
+            try:
+                fd = self._open_estop_fd()
+            except OSError as e:
+                errors.append(f"open {self.config.port}: {e}")
+            else:
+                try:
+                    _send_estop(fd)
+                    self._estop_fd = fd
+                    return
+                except OSError as e:
+                    errors.append(f"fresh fd: {e}")
+                    with contextlib.suppress(OSError):
+                        os.close(fd)
+            raise BusFault(self.name, "emergency torque off could not be sent: "
+                           + "; ".join(errors), fault="estop")
+
+    # ---- operator operations (run them with `await bus.call(...)`) ------------------------
+
+    def ping(self, servo_id: int) -> ServoInfo | None:
+        """Ping one id and read its model and firmware; None if it does not answer.
+
+        Example::
+
+            info = await bus.call(lambda: bus.ping(3))
+        """
+        try:
+            return self._retry(lambda: self._info(servo_id))
+        except BusFault as e:
+            if e.transient:
+                return None
+            raise
+
+    def scan(self, ids: Iterable[int] = range(codec.MAX_ID + 1)) -> list[ServoInfo]:
+        """Ping every id in `ids` (default all, 0..253) and report the servos
+        that answer. Beats the heartbeat as it goes: a full scan takes about
+        254 x `timeout_ms`, longer than the watchdog allows for one tick.
+
+        Example::
+
+            servos = await bus.call(bus.scan, timeout=10)
+        """
+        found: list[ServoInfo] = []
+        for servo_id in ids:
+            info = self.ping(servo_id)
+            if info is not None:
+                found.append(info)
+            self.last_beat = time.monotonic()
+        return found
+
+    # ---- mapping -------------------------------------------------------------------------
+
+    def goal_ticks(self, joint: str, rad: float) -> int:
+        """The goal register value for a joint angle: clamped to the joint's
+        limits (in ticks) and to the servo's range."""
+        return self.maps[joint].to_ticks(rad)
+
+    def speed_ticks(self, joint: str, velocity: float | None) -> int:
+        """The Goal Velocity register for a profile velocity (rad/s); None =
+        the joint's limit, and no limit at all = 0, which the servo reads as
+        its top speed."""
+        act = self.by_joint[joint]
+        v = act.max_velocity if velocity is None else velocity
+        if v is None or not math.isfinite(v):
+            return 0
+        ticks = round(self.maps[joint].velocity_to_ticks(v))
+        return min(max(ticks, 1), _MAX_SPEED)  # 0 would mean "as fast as you can"
+
+    # ---- transactions (bus thread only) --------------------------------------------------
+
+    def _port(self) -> serial.Serial:
+        if self._serial is None:
+            raise BusFault(self.name, "port is not open", fault="unplugged")
+        return self._serial
+
+    def _unplugged(self, e: BaseException) -> BusFault:
+        return BusFault(self.name, f"{self.config.port}: {e}", fault="unplugged")
+
+    def _send(self, packet: bytes) -> None:
+        ser = self._port()
+        try:
+            ser.reset_input_buffer()  # whatever a late servo said is stale by now
+            ser.write(packet)
+        except serial.SerialTimeoutException as e:
+            raise BusFault(self.name, f"{self.config.port}: write timed out",
+                           fault="write_timeout") from e
+        except (serial.SerialException, OSError, termios.error) as e:
+            raise self._unplugged(e) from e
+
+    def _transact(self, packet: bytes, expect: Sequence[int], length: int,
+                  check: bool = True) -> list[Packet]:
+        """Send `packet` and collect one status with `length` params from each id
+        in `expect`, in order. A missing, corrupt or wrong-sized reply is a
+        transient `BusFault` naming the servo; a dead port a fatal one."""
+        self._parser.clear()
+        self._send(packet)
+        ser = self._port()
+        wire = 10.0 / self.config.baudrate * (len(packet) + len(expect) * (6 + length))
+        deadline = time.monotonic() + self.config.timeout_ms / 1000.0 + wire
+        got: list[Packet] = []
+        while len(got) < len(expect):
+            want = expect[len(got)]
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BusFault(self.name, f"no status from servo {want} "
+                               f"({self._joint_by_id.get(want, '?')})", device=want,
+                               fault="timeout", transient=True)
+            try:
+                ready, _, _ = select.select([ser.fileno()], [], [], left)
+                if not ready:
+                    continue
+                data = ser.read(4096)
+            except (serial.SerialException, OSError, ValueError) as e:
+                raise self._unplugged(e) from e
+            for item in self._parser.feed(data):
+                if isinstance(item, Corrupt):
+                    raise BusFault(self.name, f"corrupt status (checksum) while waiting "
+                                   f"for servo {want}", device=want, fault="checksum",
+                                   transient=True)
+                if len(got) >= len(expect) or item.id != expect[len(got)]:
+                    self.stray_replies += 1  # a late reply to an earlier request
+                    continue
+                if len(item.params) != length:
+                    raise BusFault(self.name, f"servo {item.id}: status with "
+                                   f"{len(item.params)} bytes, expected {length}",
+                                   device=item.id, fault="protocol", transient=True)
+                if check:
+                    self._check_status(item)
+                got.append(item)
+        return got
+
+    def _check_status(self, status: Packet) -> None:
+        error = status.error
+        if error:
+            self.servo_errors[status.id] = error
+            joint = self._joint_by_id.get(status.id, "?")
+            raise BusFault(self.name, f"servo {status.id} ({joint}) reports "
+                           f"{error.describe()}", device=status.id, fault=error.describe())
+        self.servo_errors.pop(status.id, None)
+
+    def _read_block(self, address: int, length: int) -> dict[int, bytes]:
+        """`length` bytes at `address` from every servo: one sync read (STS) or
+        one read per servo (SCS)."""
+        if self._sync_read:
+            statuses = self._retry(lambda: self._transact(
+                codec.sync_read(address, length, self.ids), self.ids, length))
+            return {s.id: s.params for s in statuses}
+        out: dict[int, bytes] = {}
+        for servo_id in self.ids:
+            status = self._retry(functools.partial(
+                self._transact, codec.read(servo_id, address, length), [servo_id], length))
+            out[servo_id] = status[0].params
+        return out
+
+    def _read_reg(self, servo_id: int, reg: Reg) -> int:
+        r = reg.reg
+        status = self._transact(codec.read(servo_id, r.address, r.size), [servo_id], r.size)[0]
+        joint = self._joint_by_id.get(servo_id)
+        m = self.models[joint] if joint is not None else model(DEFAULT_MODEL)
+        return m.decode(reg, status.params)
+
+    def _set_torque(self, on: bool) -> None:
+        """Torque on or off for every servo, then read it back: a torque off is
+        only reported done when each servo says so."""
+        address = Reg.TORQUE_ENABLE.reg.address
+        value = b"\x01" if on else b"\x00"
+
+        def attempt() -> None:
+            self._send(codec.sync_write(address, 1, {i: value for i in self.ids}))
+            states = self._read_block(address, 1)
+            wrong = [i for i, b in states.items() if b != value]
+            if wrong:
+                raise BusFault(self.name, f"torque {'on' if on else 'off'} not taken by "
+                               f"servo(s) {wrong}", device=wrong[0], fault="torque",
+                               transient=True)
+
+        self._retry(attempt)
+
+    def _info(self, servo_id: int) -> ServoInfo:
+        ping = self._transact(codec.ping(servo_id), [servo_id], 0, check=False)[0]
+        head = self._transact(codec.read(servo_id, 0, 5), [servo_id], 5, check=False)[0].params
+        number = int.from_bytes(head[3:5], "little")
+        if number not in MODELS_BY_NUMBER:
+            big = int.from_bytes(head[3:5], "big")  # SCS servos are big-endian
+            number = big if big in MODELS_BY_NUMBER else number
+        spec = MODELS_BY_NUMBER.get(number)
+        return ServoInfo(id=servo_id, model_number=number, model=spec.name if spec else "",
+                         firmware=f"{head[0]}.{head[1]}", error=ping.error.describe())
+
+    def _handshake(self, act: Actuator) -> ServoInfo:
+        try:
+            info = self._retry(lambda: self._info(act.id))
+        except BusFault as e:
+            if not e.transient:
+                raise
+            raise BusFault(self.name, f"servo {act.id} ({act.name}) does not answer on "
+                           f"{self.config.port}: {e.message}", device=act.id,
+                           fault="missing") from e
+        if info.error != "ok":
+            raise BusFault(self.name, f"servo {act.id} ({act.name}) reports {info.error}",
+                           device=act.id, fault=info.error)
+        return info
+
+    def _open_estop_fd(self) -> int:
+        # write-only, no controlling tty, no flock: works next to pyserial's exclusive open
+        return os.open(self.config.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+
+
+def _send_estop(fd: int) -> None:
+    _write_all(fd, ESTOP_PACKET * 2)
+    with contextlib.suppress(termios.error, OSError):
+        termios.tcdrain(fd)  # on the wire, not just in a buffer
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    deadline = time.monotonic() + 0.05
+    while view:
+        try:
+            n = os.write(fd, view)
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise
+            select.select([], [fd], [], 0.005)
+            continue
+        view = view[n:]
+
+
+def _tick_map(act: Actuator, m: Model) -> TickMap:
+    """The actuator's map, with its tick range narrowed to the joint limits so
+    a goal outside them never reaches the wire, whatever the caller did."""
+    zero = m.centre if act.config.zero is None else act.config.zero
+    free = TickMap(m.resolution, zero, act.config.reverse, -(1 << 30), 1 << 30)
+    lo, hi = m.min_tick, m.max_tick
+    for limit, is_upper in ((act.lower, False), (act.upper, True)):
+        if not math.isfinite(limit):
+            continue
+        tick = free.to_ticks(limit)
+        if is_upper != act.config.reverse:
+            hi = min(hi, tick)
+        else:
+            lo = max(lo, tick)
+    if lo > hi:
+        raise BbdError(ErrorKind.INVALID_ARGUMENT,
+                       f"{act.name}: joint limits [{act.lower}, {act.upper}] with zero "
+                       f"{zero} fall outside the servo's range {m.min_tick}..{m.max_tick}",
+                       device=act.id)
+    return TickMap(m.resolution, zero, act.config.reverse, lo, hi)

@@ -1,0 +1,505 @@
+"""FeetechBus end to end: the real bus thread on a real asyncio loop, real
+pyserial on a real pty, the emulated chain answering on the other side."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from bbd.errors import BusFault
+from bbd.messages import BusState
+from drivers.base import Actuator
+from drivers.emulation import PtyLink
+from drivers.feetech.bus import ESTOP_PACKET, FeetechBus, ServoInfo
+from drivers.feetech.codec import BROADCAST_ID, Instruction, Packet, StatusError
+from drivers.feetech.emulator import FeetechChain
+from drivers.feetech.table import GOAL_BLOCK, Reg
+
+TICK = 2 * math.pi / 4096
+GOAL_ADDR = GOAL_BLOCK[0]
+TORQUE_ADDR = Reg.TORQUE_ENABLE.reg.address
+
+
+def frames(link: PtyLink) -> list[Packet]:
+    return [f.packet for f in link.frames]
+
+
+def is_torque_write(p: Packet, value: int) -> bool:
+    return (p.code == Instruction.SYNC_WRITE and p.params[0] == TORQUE_ADDR
+            and all(b == value for b in p.params[3::2]))
+
+
+def goal_writes(link: PtyLink) -> list[dict[int, tuple[int, int]]]:
+    """Every goal sync write seen on the wire: id -> (position, velocity) ticks."""
+    out = []
+    for p in frames(link):
+        if p.code == Instruction.SYNC_WRITE and p.params[0] == GOAL_ADDR:
+            body, step = p.params[2:], GOAL_BLOCK[1] + 1
+            out.append({body[i]: (int.from_bytes(body[i + 2:i + 4], "little"),
+                                  int.from_bytes(body[i + 6:i + 8], "little"))
+                        for i in range(0, len(body), step)})
+    return out
+
+
+async def started(h: Any) -> None:
+    h.start()
+    await asyncio.wait_for(h.bus.ready, 3)
+
+
+# ---- handshake ------------------------------------------------------------------------
+
+
+def test_open_pings_every_servo_and_reads_its_model(make_harness: Any, link: PtyLink) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        seen = frames(link)
+        for servo_id in (1, 2, 3):
+            assert Packet(servo_id, Instruction.PING) in seen
+            assert Packet(servo_id, Instruction.READ, bytes([0, 5])) in seen
+        # a (re)started bus is disarmed: torque off was sent and confirmed
+        assert any(is_torque_write(p, 0) for p in seen)
+        await h.until(lambda: h.bus.state is BusState.UP)
+        await h.until(lambda: h.states, what="a reading")
+        assert set(h.latest) == {"shoulder_pan", "shoulder_lift", "elbow_flex"}
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_missing_servo_fails_open_naming_it(chain: FeetechChain, make_harness: Any) -> None:
+    chain.faults.missing.add(2)
+
+    async def main() -> None:
+        h = make_harness()
+        h.start()
+        with pytest.raises(BusFault) as err:
+            await asyncio.wait_for(h.bus.ready, 3)
+        assert err.value.device == 2 and err.value.fault == "missing"
+        assert "servo 2 (shoulder_lift)" in err.value.message
+        assert not err.value.transient
+        await h.until(lambda: h.faults, what="the fault on the loop")
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_wrong_model_fails_open_naming_both(link: PtyLink, make_harness: Any,
+                                            make_actuator: Callable[..., Actuator]) -> None:
+    async def main() -> None:
+        h = make_harness([make_actuator("wrist", 1, model="sts3250")])
+        h.start()
+        with pytest.raises(BusFault) as err:
+            await asyncio.wait_for(h.bus.ready, 3)
+        assert err.value.device == 1 and err.value.fault == "model"
+        assert "777" in err.value.message and "2825" in err.value.message
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_scan_and_ping_return_plain_data(chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        found = await h.bus.call(lambda: h.bus.scan(range(0, 8)), timeout=5)
+        assert found == [ServoInfo(id=i, model_number=777, model="sts3215", firmware="3.10")
+                         for i in (1, 2, 3)]
+        assert await h.bus.call(lambda: h.bus.ping(2)) == found[1]
+        assert await h.bus.call(lambda: h.bus.ping(9)) is None
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_ping_reports_error_bits_of_a_servo_not_on_the_robot(
+        chain: FeetechChain, make_harness: Any, make_actuator: Callable[..., Actuator]) -> None:
+    async def main() -> None:
+        h = make_harness([make_actuator("a", 1), make_actuator("b", 2)])
+        await started(h)
+        chain.faults.error_bits[3] = StatusError.VOLTAGE
+        info = await h.bus.call(lambda: h.bus.ping(3))
+        assert info is not None and info.error == "voltage" and info.model == "sts3215"
+        assert h.faults == []
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_a_full_scan_keeps_the_heartbeat_fresh(make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness(timeout_ms=2.0)
+        await started(h)
+        beats: list[float] = []
+        stop = asyncio.Event()
+
+        async def watch() -> None:
+            while not stop.is_set():
+                beats.append(time.monotonic() - h.bus.last_beat)
+                await asyncio.sleep(0.01)
+
+        watcher = asyncio.create_task(watch())
+        await h.bus.call(h.bus.scan, timeout=10)  # 254 ids, ~0.5 s of timeouts
+        stop.set()
+        await watcher
+        assert max(beats) < 3 * h.bus.period + 0.05
+        await h.stop()
+
+    asyncio.run(main())
+
+
+# ---- arm, move, mapping -----------------------------------------------------------------
+
+
+def test_arm_writes_present_positions_before_torque_on(chain: FeetechChain, link: PtyLink,
+                                                       make_harness: Any) -> None:
+    # the arm was moved by hand while disarmed; the goal registers still say 2048
+    chain.move_by_hand(1, 1000)
+    chain.move_by_hand(2, 3000)
+
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        seen = frames(link)
+        goal_at = next(i for i, p in enumerate(seen)
+                       if p.code == Instruction.SYNC_WRITE and p.params[0] == GOAL_ADDR)
+        torque_at = next(i for i, p in enumerate(seen) if is_torque_write(p, 1))
+        assert goal_at < torque_at
+        assert {k: v[0] for k, v in goal_writes(link)[0].items()} == {1: 1000, 2: 3000, 3: 2048}
+        assert [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2, 3)] == [1, 1, 1]
+        assert h.bus.torque_on
+        # several ticks later nothing has jumped toward the stale goal
+        n = len(h.states)
+        await h.until(lambda: len(h.states) > n + 5, what="ticks")
+        assert chain.get(1, Reg.PRESENT_POSITION) == 1000
+        assert chain.get(2, Reg.PRESENT_POSITION) == 3000
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_move_converges_and_reads_back_in_rad(chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        h.bus.set_goals({"shoulder_pan": 0.5, "elbow_flex": -0.25})
+        await h.until(lambda: abs(h.latest["shoulder_pan"].position - 0.5) < TICK
+                      and abs(h.latest["elbow_flex"].position + 0.25) < TICK, what="arrival")
+        assert chain.get(1, Reg.PRESENT_POSITION) == 2048 + round(0.5 / TICK)
+        assert chain.get(3, Reg.PRESENT_POSITION) == 2048 - round(0.25 / TICK)
+        assert abs(h.latest["shoulder_lift"].position) < TICK
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_velocity_reads_back_signed_in_rad_per_s(chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        h.bus.set_goals({"shoulder_pan": -1.5}, velocity=1.0)
+        await h.until(lambda: h.latest["shoulder_pan"].velocity < -0.9, what="moving")
+        assert h.latest["shoulder_pan"].velocity == pytest.approx(-1.0, abs=2 * TICK)
+        assert h.latest["shoulder_pan"].effort < 0  # load carries the direction too
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_velocity_limit_goes_to_the_goal_velocity_register(
+        chain: FeetechChain, link: PtyLink, make_harness: Any,
+        make_actuator: Callable[..., Actuator]) -> None:
+    acts = [make_actuator("a", 1, max_velocity=2.0), make_actuator("b", 2, max_velocity=None),
+            make_actuator("c", 3, max_velocity=2.0)]
+
+    async def main() -> None:
+        h = make_harness(acts)
+        await started(h)
+        await h.bus.arm()
+        h.bus.set_goals({"a": 0.1, "b": 0.1, "c": 0.1}, velocity={"a": 1.0, "c": 50.0})
+        await h.until(lambda: len(goal_writes(link)) >= 2, what="the goal write")
+        speeds = {k: v[1] for k, v in goal_writes(link)[1].items()}
+        assert speeds[1] == round(1.0 / TICK)   # asked for 1 rad/s
+        assert speeds[2] == 0                   # no limit anywhere: the servo's top speed
+        assert speeds[3] == round(2.0 / TICK)   # asked for more than the joint allows
+        assert chain.get(1, Reg.GOAL_VELOCITY) == round(1.0 / TICK)
+        # no velocity given: the joint's own limit
+        h.bus.set_goals({"a": 0.2})
+        await h.until(lambda: len(goal_writes(link)) >= 3, what="the next goal write")
+        assert goal_writes(link)[2][1][1] == round(2.0 / TICK)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_emulated_motion_respects_the_profile_velocity(chain: FeetechChain,
+                                                       make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        t0 = time.monotonic()
+        h.bus.set_goals({"shoulder_pan": 0.6}, velocity=2.0)
+        await h.until(lambda: abs(h.latest["shoulder_pan"].position - 0.6) < TICK)
+        # 0.3 s at 2 rad/s; the tick and the pty add a little
+        assert 0.28 <= time.monotonic() - t0 <= 0.6
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_goals_beyond_the_limits_are_clamped_before_the_wire(
+        chain: FeetechChain, link: PtyLink, make_harness: Any,
+        make_actuator: Callable[..., Actuator]) -> None:
+    acts = [make_actuator("a", 1, lower=-0.5, upper=0.5), make_actuator("b", 2),
+            make_actuator("c", 3)]
+
+    async def main() -> None:
+        h = make_harness(acts)
+        await started(h)
+        await h.bus.arm()
+        assert h.bus.set_goals({"a": 3.0}) == {"a": 0.5}
+        await h.until(lambda: len(goal_writes(link)) >= 2)
+        assert goal_writes(link)[1][1][0] == 2048 + round(0.5 / TICK)
+        # even a driver-level write that skips set_goals cannot go past the limit
+        await h.bus.call(lambda: h.bus.write({"a": -3.0}, {"a": None}))
+        await h.until(lambda: len(goal_writes(link)) >= 3)
+        assert goal_writes(link)[2][1][0] == 2048 - round(0.5 / TICK)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_reverse_and_zero_offset(chain: FeetechChain, link: PtyLink, make_harness: Any,
+                                 make_actuator: Callable[..., Actuator]) -> None:
+    chain.move_by_hand(1, 1100)
+    acts = [make_actuator("a", 1, zero=1000, reverse=True), make_actuator("b", 2, zero=3000),
+            make_actuator("c", 3)]
+
+    async def main() -> None:
+        h = make_harness(acts)
+        await started(h)
+        await h.until(lambda: h.states)
+        # 100 ticks above zero on a reversed servo is a negative joint angle
+        assert h.latest["a"].position == pytest.approx(-100 * TICK)
+        assert h.latest["b"].position == pytest.approx((2048 - 3000) * TICK)
+        await h.bus.arm()
+        h.bus.set_goals({"a": 0.2, "b": 0.0})
+        await h.until(lambda: abs(h.latest["a"].position - 0.2) < TICK
+                      and abs(h.latest["b"].position) < TICK)
+        assert chain.get(1, Reg.PRESENT_POSITION) == 1000 - round(0.2 / TICK)
+        assert chain.get(2, Reg.PRESENT_POSITION) == 3000
+        await h.stop()
+
+    asyncio.run(main())
+
+
+# ---- disarm and the emergency path ----------------------------------------------------
+
+
+def test_disarm_turns_torque_off_and_confirms(chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        assert await h.bus.disarm() is True
+        assert [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2, 3)] == [0, 0, 0]
+        assert not h.bus.torque_on
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_emergency_stop_works_while_the_bus_thread_is_wedged(
+        chain: FeetechChain, link: PtyLink, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        h.bus.set_goals({"shoulder_pan": 1.0}, velocity=0.5)
+        await h.until(lambda: chain.get(1, Reg.MOVING))
+        # wedge the bus thread (like an SDK call that never returns) and mute the servos
+        gate = threading.Event()
+        wedged = asyncio.ensure_future(h.bus.call(gate.wait, timeout=None))
+        chain.faults.hang = True
+        await asyncio.sleep(0)
+        t0 = time.monotonic()
+        assert await h.bus.disarm(timeout=0.2) is True
+        frame = link.wait_frame(lambda p: p == Packet(BROADCAST_ID, Instruction.WRITE,
+                                                      bytes([TORQUE_ADDR, 0])), timeout=1.0)
+        assert frame is not None and frame.t - t0 < 0.5
+        await h.until(lambda: [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2, 3)] == [0, 0, 0])
+        stopped_at = chain.get(1, Reg.PRESENT_POSITION)
+        await asyncio.sleep(0.05)
+        assert chain.get(1, Reg.PRESENT_POSITION) == stopped_at  # no longer moving
+        gate.set()
+        await wedged
+        chain.faults.hang = False
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_emergency_stop_without_arming_opens_a_fresh_fd(chain: FeetechChain,
+                                                        make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        chain.set(2, Reg.TORQUE_ENABLE, 1)  # torqued by someone else
+        assert await h.bus.emergency_disarm() is True
+        await h.until(lambda: chain.get(2, Reg.TORQUE_ENABLE) == 0, timeout=1.0)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_emergency_stop_reports_failure_when_the_port_is_gone(link: PtyLink,
+                                                              make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        link.unplug()
+        # the pty's hangup lands when the emulator thread lets go of the master fd
+        await h.until(lambda: h.faults, timeout=1.0)
+        assert await h.bus.emergency_disarm(timeout=0.5) is False
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_estop_packet_is_broadcast_torque_enable_zero() -> None:
+    expected = bytes([0xFF, 0xFF, 0xFE, 0x04, 0x03, 0x28, 0x00, 0xD2])
+    assert expected == ESTOP_PACKET
+
+
+# ---- faults -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fault", ["drop", "corrupt", "late"])
+def test_a_bad_reply_is_retried_within_the_tick(fault: str, chain: FeetechChain,
+                                                make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.until(lambda: h.states)
+        setattr(chain.faults, fault, 1)
+        await h.until(lambda: h.bus.stats.retries >= 1, what="a retry")
+        n = len(h.states)
+        await h.until(lambda: len(h.states) > n + 3, what="more readings")
+        assert h.faults == []
+        assert h.bus.state is BusState.UP
+        assert sum(h.bus.stats.errors_by_device.values()) >= 1
+        assert h.bus.stats.failed_ticks == 0
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_a_servo_that_stops_answering_degrades_then_downs_the_bus(
+        chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness(down_after=0.3)
+        await started(h)
+        await h.until(lambda: h.states)
+        chain.faults.missing.add(3)
+        await h.until(lambda: h.faults, what="the bus going down")
+        states = [s for s, _ in h.statuses]
+        assert BusState.DEGRADED in states and states[-1] is BusState.DOWN
+        assert h.faults[0].device == 3 and h.faults[0].fault == "down"
+        assert h.bus.stats.errors_by_device.get("3", 0) > 0
+        await h.stop()
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize(("bits", "name"), [
+    (StatusError.OVERLOAD, "overload"),
+    (StatusError.OVERHEAT, "overheat"),
+    (StatusError.VOLTAGE, "voltage"),
+])
+def test_servo_error_bits_end_the_loop_naming_servo_and_bits(
+        bits: StatusError, name: str, chain: FeetechChain, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        chain.faults.error_bits[2] = bits
+        await h.until(lambda: h.faults, timeout=1.0, what="the fault")
+        f = h.faults[0]
+        assert (f.device, f.fault, f.transient) == (2, name, False)
+        assert "servo 2 (shoulder_lift)" in f.message
+        assert h.bus.servo_errors[2] == bits
+        assert h.statuses[-1][0] is BusState.DOWN
+        # the robot ends safe: the emergency path still works after the loop died
+        assert await h.bus.emergency_disarm() is True
+        await h.until(lambda: [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2, 3)] == [0, 0, 0],
+                      timeout=1.0)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_unplug_is_a_prompt_fatal_fault_and_replug_reopens(
+        chain: FeetechChain, link: PtyLink, make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness()
+        await started(h)
+        await h.bus.arm()
+        t0 = time.monotonic()
+        link.unplug()
+        await h.until(lambda: h.faults, timeout=1.0, what="the unplug fault")
+        f = h.faults[0]
+        assert f.fault == "unplugged" and not f.transient
+        assert h.fault_times[0] - t0 < 0.2  # a tick or two, not a timeout cascade
+        await h.until(lambda: not h.bus.alive(), what="the thread to end")
+        # the adapter comes back under the same name: a new start pings every servo
+        link.replug()
+        link.frames.clear()
+        h.faults.clear()
+        await started(h)
+        seen = frames(link)
+        assert {p.id for p in seen if p.code == Instruction.PING} == {1, 2, 3}
+        await h.until(lambda: h.bus.state is BusState.UP)
+        assert not h.bus.torque_on
+        await h.bus.arm()
+        h.bus.set_goals({"shoulder_pan": 0.3})
+        await h.until(lambda: abs(h.latest["shoulder_pan"].position - 0.3) < TICK)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_open_fails_cleanly_when_the_port_does_not_exist(
+        make_actuator: Callable[..., Actuator], tmp_path: Any) -> None:
+    from bbd.config import BusConfig
+
+    async def main() -> None:
+        bus = FeetechBus("arm", BusConfig(driver="feetech", port=str(tmp_path / "nope")),
+                         [make_actuator("a", 1)])
+        faults: list[BusFault] = []
+        bus.start(asyncio.get_running_loop(), lambda *a: None, faults.append)
+        with pytest.raises(BusFault) as err:
+            await asyncio.wait_for(bus.ready, 2)
+        assert err.value.fault == "unplugged" and "nope" in err.value.message
+        await asyncio.to_thread(bus.stop)
+
+    asyncio.run(main())
+
+
+def test_duplicate_ids_are_refused_at_construction(make_actuator: Callable[..., Actuator]) -> None:
+    from bbd.config import BusConfig
+    from bbd.errors import BbdError
+
+    with pytest.raises(BbdError, match="also used by a"):
+        FeetechBus("arm", BusConfig(driver="feetech", port="/dev/null"),
+                   [make_actuator("a", 1), make_actuator("b", 1)])
