@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import tempfile
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from bbd.command import JointSample
 from bbd.config import BusConfig
 from bbd.errors import BbdError, BusFault, ErrorKind
 from bbd.messages import BusState, BusStatus, HardwareError, JointState
@@ -54,15 +56,6 @@ class SimOptions:
 
     speed: float = 1.0
     lockstep: bool = False
-
-
-@dataclass
-class JointReading:
-    position: float
-    velocity: float
-    effort: float
-    ts: float
-    estimated: bool = False
 
 
 @dataclass
@@ -110,7 +103,7 @@ class Hardware:
         self._joint_bus: dict[str, Bus] = {
             a.joint: bus for bus in buses.values() for a in bus.actuators
         }
-        self._joints: dict[str, JointReading] = {}
+        self._joints: dict[str, JointSample] = {}
         self._watchdog: asyncio.Task[None] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._stopping = False
@@ -137,9 +130,9 @@ class Hardware:
         bus = slot.bus
         bus.start(
             self._loop,
-            on_state=lambda s, ts, est, n=name: self._on_state(n, s, ts, est),
-            on_fault=lambda f, n=name: self._on_fault(n, f),
-            on_status=lambda st, why, n=name: self._on_status(n, st, why),
+            on_state=functools.partial(self._on_state, name),
+            on_fault=functools.partial(self._on_fault, name),
+            on_status=functools.partial(self._on_status, name),
         )
         try:
             await asyncio.wait_for(bus.ready, ready_timeout)
@@ -190,7 +183,7 @@ class Hardware:
             clamped.update(self.slots[bus_name].bus.set_goals(goals, velocity))
         return clamped
 
-    def joint_states(self) -> dict[str, JointReading]:
+    def joint_states(self) -> dict[str, JointSample]:
         return dict(self._joints)
 
     def goals(self) -> dict[str, float]:
@@ -248,7 +241,8 @@ class Hardware:
     def _on_state(self, bus: str, samples: dict[str, Sample], ts: float, estimated: bool) -> None:
         names = list(samples)
         for j, s in samples.items():
-            self._joints[j] = JointReading(s.position, s.velocity, s.effort, ts, estimated)
+            self._joints[j] = JointSample(position=s.position, velocity=s.velocity,
+                                          effort=s.effort, ts=ts)
         self.runtime.pubsub.publish(["sensor", bus], JointState(
             names=names,
             positions=[samples[n].position for n in names],
@@ -438,13 +432,12 @@ class Hardware:
 
 
 def _sim_bus(robot: Robot, sim: SimOptions) -> Bus:
-    from drivers.mujoco.bus import MujocoBus
-
     from bbd.config import SimulationConfig
+    from drivers.mujoco.bus import MujocoBus
 
     simcfg = robot.simulation or SimulationConfig()
     cfg = BusConfig(driver="mujoco", rate_hz=simcfg.rate_hz)
-    source = Path(robot.source) if getattr(robot, "source", None) else Path.cwd() / "robot.toml"
+    source = Path(robot.source) if robot.source is not None else Path.cwd() / "robot.toml"
     return MujocoBus(
         "sim", cfg, resolve_actuators(robot),
         topology=robot.topology, simulation=simcfg, robot_dir=source.parent,

@@ -35,6 +35,7 @@ import abc
 import asyncio
 import collections
 import contextlib
+import functools
 import logging
 import queue
 import threading
@@ -409,7 +410,7 @@ class Bus(abc.ABC):
                     goals, vels = dict(self._goals), dict(self._velocities)
                     self._goals_dirty = False
                 if dirty:
-                    self._retry(lambda g=goals, v=vels: self.write(g, v))
+                    self._retry(functools.partial(self.write, goals, vels))
                 samples = self._retry(self.read)
             except BusFault as e:
                 if not e.transient:

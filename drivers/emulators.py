@@ -1,0 +1,58 @@
+"""`bbd --emulate`: every hardware bus of a robot file on an emulated device.
+
+Serial buses get a servo chain on a pseudo-terminal (the real pyserial and
+dynamixel-sdk stacks run above it); a PCA9685 gets an emulated chip at the
+smbus2 boundary. Each servo rests at its `zero` (or its model's centre).
+
+Example::
+
+    port, kwargs, handle = start_emulator("arm", bus_config, actuators, Path("/tmp/x"))
+    bus = FeetechBus("arm", replace(bus_config, port=port), actuators, **kwargs)
+    ...
+    handle.stop()
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from bbd.config import BusConfig
+from drivers.base import Actuator
+
+
+def start_emulator(
+    name: str, cfg: BusConfig, actuators: Sequence[Actuator], workdir: Path
+) -> tuple[str, dict[str, Any], Any]:
+    """Start the emulator for one bus: (port to open, extra bus kwargs, handle
+    with a ``stop()``)."""
+    if cfg.driver in ("feetech", "dynamixel"):
+        from drivers.emulation import ChainEmulator, PtyLink
+
+        chain: ChainEmulator
+        if cfg.driver == "feetech":
+            from drivers.feetech.emulator import FeetechChain
+            from drivers.feetech.table import model as feetech_model
+
+            servos: dict[int, str] = {}
+            positions: dict[int, int] = {}
+            for a in actuators:
+                spec = feetech_model(a.config.model or "sts3215")
+                servos[a.id] = a.config.model or "sts3215"
+                positions[a.id] = a.config.zero if a.config.zero is not None else spec.centre
+            chain = FeetechChain(servos, positions=positions)
+        else:
+            from drivers.dynamixel.emulator import DynamixelChain
+
+            chain = DynamixelChain.for_actuators(actuators)
+        link = PtyLink(chain, workdir / f"{name}.tty").start()
+        return link.path, {}, link
+    if cfg.driver == "pca9685":
+        from drivers.pca9685.emulator import FakeI2C, FakePCA9685
+
+        adapter = FakeI2C(FakePCA9685(address=cfg.address, osc_hz=cfg.osc_hz),
+                          port=cfg.port or "/dev/i2c-1")
+        return cfg.port or "/dev/i2c-1", {"smbus_factory": adapter}, adapter
+    raise ValueError(f"bus {name}: no emulator for driver {cfg.driver!r}; "
+                     "expected feetech, dynamixel or pca9685")
