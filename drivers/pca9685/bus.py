@@ -27,6 +27,29 @@ A NACK or bus error (``OSError`` 121, 6, 5, 110, 11) is a transient
 `BusFault` retried within the tick; a missing bus (``FileNotFoundError``)
 fails `open`; a vanished adapter (ENODEV) ends the loop at once.
 
+The PCA9685 keeps generating its last pulses on its own when the host dies
+or the I2C adapter vanishes; an emergency stop that cannot reach the chip is
+reported as unconfirmed (the robot goes to ``error``). Wire the OE pin to a
+hardware kill for a real last line of defence.
+
+Robot file::
+
+    [buses.servos]
+    driver = "pca9685"
+    port = "/dev/i2c-1"        # or "1"
+    address = 0x40
+    frequency = 50.0           # PWM Hz (prescale 121 -> 50.03 Hz)
+    osc_hz = 25_000_000.0      # measure your board: a 26.3 MHz chip turns 1500 us into 1424
+    rate_hz = 50
+
+    [actuators.pan]
+    bus = "servos"
+    joint = "pan"              # needs finite lower/upper limits; velocity drives the estimate
+    id = 0                     # channel 0..15
+    min_us = 1000.0            # pulse at the joint's lower limit
+    max_us = 2000.0            # pulse at the upper limit
+    reverse = false            # true: lower limit -> max_us
+
 Example::
 
     bus = PCA9685Bus("servos", BusConfig(driver="pca9685", port="/dev/i2c-1"), actuators)

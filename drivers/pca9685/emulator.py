@@ -362,10 +362,11 @@ class FakeI2C:
             raise OSError(errno.EBADF, "Bad file descriptor")
         if not self.plugged:
             raise OSError(errno.ENODEV, "No such device")
-        delay = f.delay_s
-        if f.late > 0:
-            f.late -= 1
-            delay += f.late_s
+        with self.lock:  # fault counters are shared by every handle's thread
+            delay = f.delay_s
+            if f.late > 0:
+                f.late -= 1
+                delay += f.late_s
         if delay > 0:
             time.sleep(delay)
         with self.lock:

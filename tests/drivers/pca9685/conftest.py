@@ -79,11 +79,15 @@ class Rig:
     def _on_status(self, state: BusState, reason: str) -> None:
         self.statuses.append((state, reason))
 
-    async def tick(self) -> None:
-        """Returns after at least one whole tick (write + read) ran: ops are
-        run between ticks, so two of them bracket one."""
-        await self.bus.call(lambda: None)
-        await self.bus.call(lambda: None)
+    async def tick(self, n: int = 1, timeout: float = 2.0) -> None:
+        """Returns once `n` whole ticks (write + read) started after the call
+        have finished: the tick counter moves after each tick's read."""
+        target = self.bus.stats.ticks + n + 1  # the tick in progress may predate the call
+        deadline = asyncio.get_running_loop().time() + timeout
+        while self.bus.stats.ticks < target:
+            if asyncio.get_running_loop().time() > deadline:
+                raise TimeoutError(f"bus made {self.bus.stats.ticks} of {target} ticks")
+            await asyncio.sleep(0.001)
 
     async def fault(self, timeout: float = 3.0) -> BusFault:
         await asyncio.wait_for(self._fault_event.wait(), timeout)

@@ -24,6 +24,18 @@ MakeActuator = Callable[..., Any]
 Run = Callable[..., Any]
 
 
+async def ticks(bus: PCA9685Bus, n: int = 2, timeout: float = 2.0) -> None:
+    """Until `n` more ticks of `bus` have finished."""
+    target = bus.stats.ticks + n
+    deadline = time.monotonic() + timeout
+    while True:
+        if bus.stats.ticks >= target:
+            return
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"bus {bus.name} stalled")
+        await asyncio.sleep(0.001)
+
+
 def led_writes(frames: list[I2CFrame]) -> list[I2CFrame]:
     return [f for f in frames if f.ok and f.op is Op.WRITE_BLOCK
             and led_channel(f.register) is not None]
@@ -353,7 +365,8 @@ def test_unplug_is_fatal_at_once_and_replug_reconfigures(make_rig: MakeRig, arun
         fault = await rig.fault()
         assert time.monotonic() - t0 < 0.5, "unplug noticed within a few ticks"
         assert fault.fault == "unplugged" and not fault.transient
-        assert not rig.bus.alive() or await asyncio.to_thread(rig.bus.stop) is None
+        await asyncio.to_thread(rig.bus.stop)
+        assert not rig.bus.alive()
         # the daemon's watchdog restarts the bus once the adapter is back
         rig.i2c.replug()
         rig.dev.power_on()  # the board lost power too
@@ -500,3 +513,59 @@ def test_frequency_out_of_range_is_refused(make_actuator: MakeActuator) -> None:
         PCA9685Bus("servos", BusConfig(driver="pca9685", port="1", frequency=5.0),
                    [make_actuator("pan", 0, -1.0, 1.0)])
     assert e.value.data["field"] == "frequency"
+
+
+@pytest.mark.parametrize("port", ["/dev/i2c-99", "99"])
+def test_real_smbus2_on_a_missing_bus_fails_open(make_actuator: MakeActuator, arun: Run,
+                                                 port: str) -> None:
+    """The default factory is smbus2 itself: a bus that does not exist is a
+    clear open failure, not a crash."""
+    bus = PCA9685Bus("servos", BusConfig(driver="pca9685", port=port),
+                     [make_actuator("pan", 0, -1.0, 1.0)])
+
+    async def body() -> None:
+        bus.start(asyncio.get_running_loop(), lambda *a: None, lambda f: None)
+        with pytest.raises(BusFault) as e:
+            await asyncio.wait_for(bus.ready, 5.0)
+        assert e.value.fault == "missing" and port in e.value.message
+        await asyncio.to_thread(bus.stop)
+
+    arun(body)
+
+
+def test_two_chips_share_one_adapter(make_actuator: MakeActuator, arun: Run,
+                                     clock_type: Any) -> None:
+    """Two boards (0x40, 0x41) on one I2C bus, one Bus each: each drives and
+    stops only its own chip."""
+    from drivers.pca9685.emulator import FakeI2C
+
+    a, b = FakePCA9685(0x40), FakePCA9685(0x41)
+    i2c = FakeI2C(a, b)
+    buses = [
+        PCA9685Bus(name, BusConfig(driver="pca9685", port="/dev/i2c-1", address=addr,
+                                   rate_hz=200.0),
+                   [make_actuator(joint, 0, -1.0, 1.0)], smbus_factory=i2c.open,
+                   clock=clock_type())
+        for name, addr, joint in (("left", 0x40, "l"), ("right", 0x41, "r"))
+    ]
+
+    async def body() -> None:
+        loop = asyncio.get_running_loop()
+        for bus in buses:
+            bus.start(loop, lambda *x: None, lambda f: None)
+            await bus.ready
+            await bus.arm()
+        left, right = buses
+        left.set_goals({"l": 1.0})
+        right.set_goals({"r": -1.0})
+        await asyncio.gather(ticks(left), ticks(right))
+        assert a.pulse_us(0) == pytest.approx(2000, abs=5)
+        assert b.pulse_us(0) == pytest.approx(1000, abs=5)
+        assert await left.emergency_disarm() is True
+        assert a.is_off(0) and not b.is_off(0)
+        assert a.violations == b.violations == []
+        for bus in buses:
+            await asyncio.to_thread(bus.stop)
+        assert b.is_off(0)
+
+    arun(body)
