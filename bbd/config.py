@@ -67,7 +67,8 @@ class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     port: str = ""  # serial device, or I2C bus ("/dev/i2c-1" or "1")
     baudrate: int = 1_000_000
     rate_hz: float = 100.0
-    stall_ticks: int = 3  # watchdog: a tick this many periods late is a fault
+    stall_ticks: int = 3  # watchdog: a tick this many periods late is a fault...
+    stall_min_ms: float = 100.0  # ...but never less late than this (scheduler noise)
     retries: int = 2  # transient failures retried within one tick
     degraded_after: int = 3  # consecutive failed ticks before `degraded`
     down_after: float = 1.0  # seconds of failed ticks before `down` (bus restarts)

@@ -69,6 +69,15 @@ class _BusSlot:
     handled_faults: int = 0
 
 
+def stall_limit(bus: Bus) -> float:
+    """Seconds since the last heartbeat after which a bus counts as stalled:
+    the tick that is due plus `stall_ticks` periods, and never less than
+    `stall_min_ms` (a loaded 2-core board misses a 10 ms tick now and then;
+    that is jitter, not a wedged bus)."""
+    cfg = bus.config
+    return bus.period + max(cfg.stall_ticks * bus.period, cfg.stall_min_ms / 1e3)
+
+
 def resolve_actuators(robot: Robot, bus: str | None = None) -> list[Actuator]:
     """Actuators (of one bus, or all) resolved against their joints' limits."""
     out: list[Actuator] = []
@@ -206,7 +215,7 @@ class Hardware:
             if not bus.alive():
                 return False
             if not getattr(bus, "lockstep", False) and \
-                    now - bus.last_beat > bus.config.stall_ticks * bus.period + 0.5:
+                    now - bus.last_beat > stall_limit(bus) + 0.5:
                 return False
         return True
 
@@ -325,10 +334,12 @@ class Hardware:
                         name, "bus thread died", fault="dead_thread"))
                 elif not getattr(bus, "lockstep", False):
                     overdue = now - bus.last_beat
-                    if overdue > bus.config.stall_ticks * bus.period:
+                    if overdue > stall_limit(bus):
                         self._on_fault(name, BusFault(
                             name, f"bus loop stalled: no tick for {overdue * 1e3:.0f} ms "
-                            f"(limit {bus.config.stall_ticks} ticks at {bus.config.rate_hz:g} Hz)",
+                            f"(limit {stall_limit(bus) * 1e3:.0f} ms: {bus.config.stall_ticks} "
+                            f"ticks at {bus.config.rate_hz:g} Hz, at least "
+                            f"{bus.config.stall_min_ms:g} ms)",
                             fault="stall"))
 
     # ---- safety hooks --------------------------------------------------------------------
