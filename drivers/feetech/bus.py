@@ -118,6 +118,7 @@ class FeetechBus(Bus):
     def open(self) -> None:
         """Open the port, ping every servo, check its model and operating mode,
         and switch torque off (a (re)started bus is disarmed)."""
+        self.close()  # a stale port from an earlier run, if any
         try:
             self._serial = serial.Serial(self.config.port, self.config.baudrate, timeout=0,
                                          write_timeout=0.5, exclusive=True)
@@ -127,6 +128,15 @@ class FeetechBus(Bus):
         with contextlib.suppress(Exception):
             # USB adapters batch bytes for 16 ms otherwise; a pty refuses (ENOTTY)
             self._serial.set_low_latency_mode(True)
+        try:
+            self._handshake_all()
+        except BaseException:
+            # base does not call close() after a failed open; a leaked fd would
+            # keep the exclusive lock and fail every restart
+            self.close()
+            raise
+
+    def _handshake_all(self) -> None:
         for act in self.actuators:
             expected = self.models[act.joint]
             info = self._handshake(act)

@@ -176,6 +176,25 @@ class FeetechChain(ChainEmulator):
             _defaults(servo, (positions or {}).get(servo_id, spec.centre))
             self.servos[servo_id] = servo
 
+    @classmethod
+    def for_actuators(cls, actuators: Iterable[Any]) -> FeetechChain:
+        """A chain with one servo per actuator (a `drivers.base.Actuator`: its
+        id, model and zero), each resting at its zero tick, so a robot file
+        runs against it unchanged (``bbd --emulate``).
+
+        Example::
+
+            chain = FeetechChain.for_actuators(bus.actuators)
+        """
+        servos: dict[int, Model] = {}
+        positions: dict[int, int] = {}
+        for act in actuators:
+            spec = model(act.config.model or "sts3215")
+            servos[act.id] = spec
+            zero = spec.centre if act.config.zero is None else act.config.zero
+            positions[act.id] = min(max(zero, spec.min_tick), spec.max_tick)
+        return cls(servos, positions)
+
     # ---- test helpers (thread-safe) ------------------------------------------------------
 
     def get(self, servo_id: int, reg: Reg) -> int:

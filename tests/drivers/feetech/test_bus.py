@@ -90,6 +90,82 @@ def test_missing_servo_fails_open_naming_it(chain: FeetechChain, make_harness: A
     asyncio.run(main())
 
 
+def test_a_failed_open_releases_the_port_so_a_restart_can_succeed(
+        chain: FeetechChain, make_harness: Any) -> None:
+    chain.faults.missing.add(3)
+
+    async def main() -> None:
+        h = make_harness()
+        h.start()
+        with pytest.raises(BusFault):
+            await asyncio.wait_for(h.bus.ready, 3)
+        await h.until(lambda: not h.bus.alive())
+        chain.faults.missing.clear()  # the servo's cable is pushed back in
+        await started(h)  # the same bus object, restarted like the watchdog does
+        await h.until(lambda: h.states)
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_a_second_bus_on_the_same_port_is_refused(make_harness: Any) -> None:
+    async def main() -> None:
+        first, second = make_harness(), make_harness()
+        await started(first)
+        second.start()
+        with pytest.raises(BusFault) as err:
+            await asyncio.wait_for(second.bus.ready, 3)
+        assert err.value.fault == "unplugged" and "lock" in err.value.message
+        await first.stop()
+
+    asyncio.run(main())
+
+
+def test_a_servo_not_in_position_mode_fails_open(chain: FeetechChain,
+                                                 make_harness: Any) -> None:
+    chain.set(2, Reg.OPERATING_MODE, 1)  # wheel mode: goal positions would be ignored
+
+    async def main() -> None:
+        h = make_harness()
+        h.start()
+        with pytest.raises(BusFault) as err:
+            await asyncio.wait_for(h.bus.ready, 3)
+        assert (err.value.device, err.value.fault) == (2, "mode")
+        await h.stop()
+
+    asyncio.run(main())
+
+
+def test_chain_for_actuators_runs_the_robot_unchanged(
+        make_actuator: Callable[..., Actuator], tmp_path: Any) -> None:
+    from bbd.config import BusConfig
+
+    acts = [make_actuator("a", 1, zero=1000), make_actuator("b", 4),
+            make_actuator("c", 6, zero=3000, reverse=True)]
+    chain = FeetechChain.for_actuators(acts)
+    assert sorted(chain.servos) == [1, 4, 6]
+
+    async def main() -> None:
+        with PtyLink(chain, link=tmp_path / "ttyEMU") as link:
+            bus = FeetechBus("arm", BusConfig(driver="feetech", port=link.path), acts)
+            readings: list[Any] = []
+            got = asyncio.Event()
+
+            def on_state(s: Any, ts: float, est: bool) -> None:
+                readings.append(s)
+                got.set()
+
+            bus.start(asyncio.get_running_loop(), on_state, lambda f: None)
+            try:
+                await asyncio.wait_for(bus.ready, 3)
+                await asyncio.wait_for(got.wait(), 3)
+                assert all(abs(s.position) < 1e-9 for s in readings[-1].values())
+            finally:
+                await asyncio.to_thread(bus.stop)
+
+    asyncio.run(main())
+
+
 def test_wrong_model_fails_open_naming_both(link: PtyLink, make_harness: Any,
                                             make_actuator: Callable[..., Actuator]) -> None:
     async def main() -> None:
