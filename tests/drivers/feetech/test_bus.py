@@ -395,6 +395,24 @@ def test_disarm_turns_torque_off_and_confirms(chain: FeetechChain, make_harness:
     asyncio.run(main())
 
 
+def test_disarm_does_not_wait_for_the_next_tick(chain: FeetechChain, link: PtyLink,
+                                                make_harness: Any) -> None:
+    async def main() -> None:
+        h = make_harness(rate_hz=2.0)  # a tick every 0.5 s
+        await started(h)
+        await h.bus.arm()
+        t0 = time.monotonic()
+        disarm = asyncio.ensure_future(h.bus.disarm(timeout=2.0))
+        frame = await asyncio.to_thread(link.wait_frame, lambda p: p.encode() == ESTOP_PACKET,
+                                        1.0)
+        assert frame is not None and frame.t - t0 < 0.05
+        assert await disarm is True  # and then confirmed through the bus thread
+        assert [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2, 3)] == [0, 0, 0]
+        await h.stop()
+
+    asyncio.run(main())
+
+
 def test_emergency_stop_works_while_the_bus_thread_is_wedged(
         chain: FeetechChain, link: PtyLink, make_harness: Any) -> None:
     async def main() -> None:
