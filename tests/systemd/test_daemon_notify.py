@@ -1,0 +1,285 @@
+"""The real `bbd` process speaking the notify protocol, as systemd would see it.
+
+Each test starts ``python -m bbd`` with a real NOTIFY_SOCKET (and WATCHDOG_USEC,
+LISTEN_FDS where it matters) and drives it through its socket and signals.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bbd.testing.notify import NotifyListener, NotifyMessage
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+ROBOT = HERE / "robots" / "notify.toml"
+WATCHDOG_USEC = 200_000  # pings every 0.1 s
+STOP_TIMEOUT = 15.0  # TimeoutStopSec= in systemd/bbd.service
+
+LAUNCH_ACTIVATED = r"""
+import os, sys
+fd = int(sys.argv[1])
+if fd != 3:
+    os.dup2(fd, 3)
+    os.close(fd)
+os.environ.update(LISTEN_PID=str(os.getpid()), LISTEN_FDS="1", LISTEN_FDNAMES="bbd")
+os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
+"""
+
+
+@dataclass
+class Bbd:
+    proc: subprocess.Popen[bytes]
+    notify: NotifyListener
+    socket: str
+    log: Path
+
+    def logs(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def ready(self, timeout: float = 30.0) -> NotifyMessage:
+        try:
+            return self.notify.wait_for("READY=1", timeout, proc=self.proc)
+        except TimeoutError as e:
+            raise AssertionError(f"{e}\nlog:\n{self.logs()}") from None
+
+    def client(self) -> Any:
+        from bbctl.sync import SyncClient
+
+        return SyncClient(self.socket)
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"no exit within TimeoutStopSec; log:\n{self.logs()}") from None
+
+
+@pytest.fixture
+def workdir() -> Iterator[Path]:
+    d = Path(tempfile.mkdtemp(prefix="bbd-sd-", dir="/tmp"))  # short AF_UNIX paths
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture
+def start(workdir: Path) -> Iterator[Any]:
+    started: list[Bbd] = []
+
+    def factory(*args: str, abstract: bool = False, loop: str = "asyncio",
+                watchdog_usec: int | None = WATCHDOG_USEC, watchdog_pid: int | None = None,
+                robot: Path = ROBOT, activated: socket.socket | None = None,
+                extra_env: dict[str, str] | None = None) -> Bbd:
+        nl = NotifyListener(abstract=abstract) if abstract else \
+            NotifyListener(workdir / f"notify{len(started)}.sock")
+        sock = str(workdir / "bbd.sock")
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith(("NOTIFY_", "WATCHDOG_", "LISTEN_", "BBD_"))}
+        env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO)])
+        env.update(nl.env(watchdog_usec=watchdog_usec, watchdog_pid=watchdog_pid))
+        env.update(extra_env or {})
+        cmd = ["-m", "bbd", "--robot", str(robot), "--socket", sock, "--loop", loop,
+               "--log-level", "debug", *args]
+        log = workdir / f"bbd{len(started)}.log"
+        with open(log, "wb") as out:
+            if activated is None:
+                proc = subprocess.Popen([sys.executable, *cmd], env=env, stdout=out,
+                                        stderr=subprocess.STDOUT, cwd=workdir)
+            else:
+                fd = activated.fileno()
+                proc = subprocess.Popen([sys.executable, "-c", LAUNCH_ACTIVATED, str(fd), *cmd],
+                                        env=env, stdout=out, stderr=subprocess.STDOUT,
+                                        cwd=workdir, pass_fds=(fd,))
+        b = Bbd(proc, nl, sock, log)
+        started.append(b)
+        return b
+
+    yield factory
+    for b in started:
+        if b.proc.poll() is None:
+            b.proc.kill()
+            b.proc.wait()
+        b.notify.close()
+
+
+@pytest.mark.parametrize(("abstract", "loop"), [(False, "asyncio"), (True, "uvloop")])
+def test_ready_status_watchdog_reload_stopping_in_order(start: Any, abstract: bool,
+                                                         loop: str) -> None:
+    pytest.importorskip(loop)
+    bbd = start(abstract=abstract, loop=loop)
+    ready = bbd.ready()
+    # READY only once the socket answers: a client connects without retrying.
+    with bbd.client() as c:
+        assert c.state().state == "disarmed"
+    assert ready.index == 0, [m.raw for m in bbd.notify.messages]  # nothing before READY
+    assert ready.fields["STATUS"].startswith("notifybot: disarmed")
+
+    ping = ready
+    for _ in range(3):
+        ping = bbd.notify.wait_for("WATCHDOG=1", 5, after=ping, proc=bbd.proc)
+
+    with bbd.client() as c:
+        c.run("arm")
+        # STATUS= follows the robot: armed reads as its operational state.
+        armed = bbd.notify.wait_for("STATUS=notifybot: idle", 5, after=ping, proc=bbd.proc)
+        c.run("disarm")
+        bbd.notify.wait_for("STATUS=notifybot: disarmed", 5, after=armed, proc=bbd.proc)
+
+    bbd.proc.send_signal(signal.SIGHUP)
+    reloading = bbd.notify.wait_for("RELOADING=1", 10, proc=bbd.proc)
+    monotonic = int(reloading.fields["MONOTONIC_USEC"])
+    assert abs(monotonic / 1e6 - reloading.ts) < 5.0  # CLOCK_MONOTONIC, microseconds
+    bbd.notify.wait_for("READY=1", 10, after=reloading, proc=bbd.proc)
+
+    assert bbd.stop() == 0
+    stopping = bbd.notify.wait_for("STOPPING=1", 1)
+    assert stopping.index > reloading.index
+    # NotifyAccess=main: every datagram came from the main process.
+    assert {m.pid for m in bbd.notify.messages} == {bbd.proc.pid}
+
+
+def test_watchdog_pings_stop_while_the_event_loop_is_blocked(start: Any) -> None:
+    bbd = start()
+    ready = bbd.ready()
+    first = bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)
+    with bbd.client() as c:
+        assert c.run("block_loop", {"seconds": 1.0}) == 1.0
+    after = bbd.notify.wait_for("WATCHDOG=1", 5, after=len(bbd.notify.messages) - 1,
+                                proc=bbd.proc)
+    stamps = [m.ts for m in bbd.notify.matching("WATCHDOG=1")
+              if first.index <= m.index <= after.index]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    # WatchdogSec=2s with pings at 1 s: a loop blocked this long (scaled down
+    # here to 0.2 s / 1 s) gets no ping through, so systemd would restart bbd.
+    assert max(gaps) >= 0.9, gaps
+    assert bbd.stop() == 0
+
+
+def test_watchdog_pid_of_another_process_means_no_pings(start: Any) -> None:
+    bbd = start(watchdog_usec=20_000, watchdog_pid=1)  # would ping every 10 ms
+    ready = bbd.ready()
+    with bbd.client() as c:
+        assert c.run("pause", {"seconds": 0.3}) == 0.3
+    assert bbd.stop() == 0
+    stopping = bbd.notify.wait_for("STOPPING=1", 5)
+    assert stopping.ts - ready.ts >= 0.3  # room for 30 pings
+    assert bbd.notify.matching("WATCHDOG=1") == []
+
+
+def wait_for_path(path: Path, proc: subprocess.Popen[bytes], timeout: float = 30.0) -> None:
+    """Bounded poll for a socket file to appear (when there is no READY to wait for)."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert proc.poll() is None, f"exited with {proc.returncode}"
+        assert time.monotonic() < deadline, f"{path} never appeared"
+        time.sleep(0.01)
+
+
+def test_no_notify_socket_runs_normally(start: Any) -> None:
+    bbd = start(extra_env={"NOTIFY_SOCKET": ""})
+    wait_for_path(Path(bbd.socket), bbd.proc)
+    with bbd.client() as c:
+        assert c.state().safety == "disarmed"
+    assert bbd.stop() == 0
+    assert bbd.notify.messages == []
+    assert not Path(bbd.socket).exists()  # it bound this one itself, so it removes it
+
+
+def test_socket_activated_daemon_serves_and_never_unlinks(start: Any, workdir: Path) -> None:
+    path = str(workdir / "bbd.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen()
+    try:
+        bbd = start(activated=listener)
+        bbd.ready()
+        with bbd.client() as c:
+            assert c.state().state == "disarmed"
+        assert "socket passed by systemd" in bbd.logs()
+        assert bbd.stop() == 0
+        assert Path(path).exists()  # the socket unit owns it
+        # ...and it still works for the next activation: the backlog accepts.
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+            probe.connect(path)
+    finally:
+        listener.close()
+
+
+def test_socket_activation_with_a_datagram_socket_is_refused(start: Any,
+                                                               workdir: Path) -> None:
+    wrong = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    wrong.bind(str(workdir / "wrong.sock"))
+    try:
+        bbd = start(activated=wrong)
+        assert bbd.proc.wait(30) == 1
+    finally:
+        wrong.close()
+    assert "SOCK_DGRAM" in bbd.logs()
+    assert bbd.notify.matching("READY=1") == []
+
+
+@pytest.mark.skipif(shutil.which("systemd-socket-activate") is None,
+                    reason="systemd-socket-activate not installed")
+def test_under_systemd_socket_activate(workdir: Path) -> None:
+    path = workdir / "bbd.sock"
+    with NotifyListener(abstract=True) as nl:
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith(("NOTIFY_", "WATCHDOG_", "LISTEN_", "BBD_"))}
+        env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO)])
+        env.update(nl.env(watchdog_usec=WATCHDOG_USEC))
+        with open(workdir / "log", "wb") as log:
+            proc = subprocess.Popen(
+                ["systemd-socket-activate", "-l", str(path), "--fdname=bbd",
+                 # it passes only the variables named with -E
+                 "-E", "PYTHONPATH", "-E", "NOTIFY_SOCKET", "-E", "WATCHDOG_USEC", sys.executable,
+                 "-m", "bbd", "--robot", str(ROBOT), "--socket", str(path)],
+                env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            # Like systemd, it starts the service on the first connection.
+            wait_for_path(path, proc)
+            from bbctl.sync import SyncClient
+
+            with SyncClient(str(path)) as c:
+                assert c.state().state == "disarmed"
+            ready = nl.wait_for("READY=1", 30, proc=proc)
+            assert ready.pid == proc.pid  # systemd-socket-activate exec'd bbd in place
+            nl.wait_for("WATCHDOG=1", 5, after=ready, proc=proc)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(STOP_TIMEOUT) == 0, (workdir / "log").read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert "socket passed by systemd" in (workdir / "log").read_text()
+
+
+def test_check_config_is_usable_as_exec_start_pre(workdir: Path) -> None:
+    good = workdir / "bbd.toml"
+    good.write_text((REPO / "etc" / "bbd.toml").read_text().replace(
+        '"/etc/bbd/robots/so101.toml"', f'"{ROBOT}"'))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), str(REPO)]))
+    ok = subprocess.run([sys.executable, "-m", "bbd", "--config", str(good), "--check-config"],
+                        capture_output=True, text=True, env=env, timeout=60, check=False)
+    assert ok.returncode == 0, ok.stderr
+    assert "notifybot" in ok.stdout
+    bad = workdir / "bad.toml"
+    bad.write_text(good.read_text().replace("result_ttl = 300.0", "result_tll = 300.0"))
+    r = subprocess.run([sys.executable, "-m", "bbd", "--config", str(bad), "--check-config"],
+                       capture_output=True, text=True, env=env, timeout=60, check=False)
+    assert r.returncode != 0
+    assert str(bad) in r.stderr and "result_tll" in r.stderr
