@@ -1,0 +1,247 @@
+"""The MuJoCo model: generated from a topology, or a given MJCF matched by name."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bbd.config import ActuatorConfig, SimulationConfig
+from bbd.errors import ConfigError
+from bbd.hardware import resolve_actuators
+from bbd.robot import (
+    Geometry,
+    GeometryKind,
+    Inertial,
+    Joint,
+    JointType,
+    Limits,
+    Link,
+    Origin,
+    Topology,
+)
+from drivers.base import Actuator
+from drivers.mujoco.mjcf import SERVO_MODELS, export_mjcf, generate_mjcf, load_model, rpy_to_quat
+
+EXAMPLES = ("so101", "wx200", "pantilt")
+
+
+def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+    r, p, y = rpy
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    out: np.ndarray = rz @ ry @ rx
+    return out
+
+
+def _axis_angle(axis: tuple[float, float, float], angle: float) -> np.ndarray:
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    out: np.ndarray = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+    return out
+
+
+def urdf_fk(topology: Topology, q: dict[str, float]) -> dict[str, np.ndarray]:
+    """World position of every link by URDF rules (independent of the MJCF):
+    T_child = T_parent * Trans(xyz) * Rot(rpy) * Rot(axis, q)."""
+    frames: dict[str, tuple[np.ndarray, np.ndarray]] = {topology.root: (np.eye(3), np.zeros(3))}
+    for j in topology.tree_order():
+        rot, pos = frames[j.parent]
+        pos_c = pos + rot @ np.asarray(j.origin.xyz)
+        rot_c = rot @ _rpy_matrix(j.origin.rpy)
+        if j.movable:
+            rot_c = rot_c @ _axis_angle(j.axis, q.get(j.name, 0.0))
+        frames[j.child] = (rot_c, pos_c)
+    return {name: pos for name, (_, pos) in frames.items()}
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_each_example_robot_compiles_with_its_limits_and_gains(
+        example: Callable[[str], Any], name: str) -> None:
+    robot = example(name)
+    acts = resolve_actuators(robot)
+    sim = load_model(robot.topology, robot.simulation, acts, Path(robot.source).parent)
+    m = sim.model
+    assert sim.source == "generated"
+    assert m.nu == len(acts) == len(sim.index)
+    for act in acts:
+        joint = robot.topology.joints[act.joint]
+        idx = sim.index[act.joint]
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, act.joint)
+        assert tuple(m.jnt_range[jid]) == pytest.approx((joint.limit.lower, joint.limit.upper))
+        assert tuple(m.actuator_forcerange[idx.actuator]) == pytest.approx(
+            (-joint.limit.effort, joint.limit.effort))
+        assert m.actuator_gainprm[idx.actuator, 0] == pytest.approx(robot.simulation.kp)
+        assert m.actuator_biasprm[idx.actuator, 2] == pytest.approx(-robot.simulation.kv)
+        assert m.dof_armature[idx.dof] == pytest.approx(SERVO_MODELS[act.config.model].armature)
+    assert m.opt.gravity[2] == pytest.approx(-9.81)
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor") >= 0
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_generated_kinematics_match_the_robot_file(
+        example: Callable[[str], Any], name: str) -> None:
+    """Every link lands where the robot file's joint origins and axes put it,
+    at zero and at a bent pose."""
+    robot = example(name)
+    acts = resolve_actuators(robot)
+    sim = load_model(robot.topology, robot.simulation, acts)
+    m, d = sim.model, mujoco.MjData(sim.model)
+    bent = {a.joint: 0.3 + 0.1 * i for i, a in enumerate(acts)}
+    for q in ({}, bent):
+        d.qpos[:] = 0.0
+        for joint, value in q.items():
+            d.qpos[sim.index[joint].qpos] = value
+        mujoco.mj_kinematics(m, d)
+        expected = urdf_fk(robot.topology, q)
+        for link, pos in expected.items():
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, link)
+            assert d.xpos[bid] == pytest.approx(pos, abs=1e-9), link
+
+
+def test_so101_reaches_its_published_size(example: Callable[[str], Any]) -> None:
+    """The SO-101 gripper tip reaches about 0.4 m from the shoulder_lift axis
+    at its furthest: the real link lengths (113 + 135 mm arms, 160 mm wrist to
+    tip), not placeholders."""
+    robot = example("so101")
+    grid = np.linspace(-1.6, 1.6, 17)
+    reach = max(
+        float(np.linalg.norm(pos["gripper_frame"] - pos["upper_arm"]))
+        for a in grid for b in grid for c in grid
+        for pos in [urdf_fk(robot.topology, {"shoulder_lift": a, "elbow_flex": b,
+                                             "wrist_flex": c})]
+    )
+    assert 0.36 < reach < 0.44, reach
+
+
+def _two_link(inertial: bool = True) -> tuple[Topology, list[Actuator]]:
+    inert = Inertial(0.2, Origin((0.05, 0.0, 0.0)), (1e-4, 2e-4, 2e-4, 0.0, 0.0, 0.0))
+    links = {
+        "base": Link("base", visual=Geometry(GeometryKind.BOX, (0.1, 0.2, 0.04))),
+        "upper": Link("upper", inert if inertial else None),
+        "lower": Link("lower", inert,
+                      collision=Geometry(GeometryKind.CYLINDER, (0.01, 0.1))),
+    }
+    lim = Limits(-1.5, 1.5, 2.0, 3.0)
+    joints = {
+        "j1": Joint("j1", JointType.REVOLUTE, "base", "upper", Origin((0, 0, 0.1)), (0, 1, 0), lim),
+        "j2": Joint("j2", JointType.PRISMATIC, "upper", "lower", Origin((0.1, 0, 0)), (1, 0, 0),
+                    Limits(0.0, 0.05, 0.1, 20.0)),
+    }
+    acts = [Actuator(n, n, ActuatorConfig(bus="sim", joint=n, id=i + 1, kp=30.0 + i),
+                     joints[n].limit.lower or 0.0, joints[n].limit.upper or 0.0,
+                     joints[n].limit.velocity, joints[n].limit.effort, joints[n].type.value)
+            for i, n in enumerate(("j1", "j2"))]
+    return Topology(links, joints), acts
+
+
+def test_generated_shapes_joint_kinds_and_actuator_gains() -> None:
+    topo, acts = _two_link()
+    sim = load_model(topo, SimulationConfig(), acts)
+    m = sim.model
+    box = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "base_visual")
+    assert tuple(m.geom_size[box]) == pytest.approx((0.05, 0.1, 0.02))  # half extents
+    assert m.geom_contype[box] == 0  # visual only
+    cyl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "lower_collision")
+    assert tuple(m.geom_size[cyl][:2]) == pytest.approx((0.01, 0.05))
+    assert m.geom_contype[cyl] == 1
+    j2 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "j2")
+    assert m.jnt_type[j2] == mujoco.mjtJoint.mjJNT_SLIDE
+    # the actuator's own kp wins over [simulation] kp
+    assert m.actuator_gainprm[sim.index["j1"].actuator, 0] == pytest.approx(30.0)
+    assert m.actuator_gainprm[sim.index["j2"].actuator, 0] == pytest.approx(31.0)
+
+
+def test_missing_inertial_gets_a_default_and_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    topo, acts = _two_link(inertial=False)
+    with caplog.at_level(logging.WARNING, logger="bbd.sim"):
+        sim = load_model(topo, SimulationConfig(), acts)
+    assert "upper" in caplog.text and "no inertial" in caplog.text
+    bid = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_BODY, "upper")
+    assert sim.model.body_mass[bid] > 0
+
+
+def test_export_is_what_the_simulation_runs(example: Callable[[str], Any]) -> None:
+    robot = example("so101")
+    acts = resolve_actuators(robot)
+    xml = export_mjcf(robot.topology, robot.simulation, acts)
+    assert xml == generate_mjcf(robot.topology, robot.simulation, acts)
+    exported = mujoco.MjModel.from_xml_string(xml)
+    compiled = load_model(robot.topology, robot.simulation, acts).model
+    assert (exported.nq, exported.nu, exported.nbody) == (compiled.nq, compiled.nu,
+                                                         compiled.nbody)
+    assert np.array_equal(exported.body_mass, compiled.body_mass)
+
+
+GIVEN = """
+<mujoco model="given">
+  <option timestep="0.001"/>
+  <worldbody>
+    <body name="my_upper" pos="0 0 0.1">
+      <joint name="j1" type="hinge" axis="0 1 0" range="-1.5 1.5"/>
+      <inertial pos="0.05 0 0" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>
+      <body name="my_lower" pos="0.1 0 0">
+        <joint name="j2" type="slide" axis="1 0 0" range="0 0.05"/>
+        <inertial pos="0 0 0" mass="0.1" diaginertia="1e-5 1e-5 1e-5"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="own_j1" joint="j1" kp="77" kv="1"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def test_given_mjcf_is_used_with_joints_matched_by_name(tmp_path: Path) -> None:
+    (tmp_path / "given.xml").write_text(GIVEN)
+    topo, acts = _two_link()
+    sim = load_model(topo, SimulationConfig(mjcf="given.xml"), acts, tmp_path)
+    m = sim.model
+    assert sim.source == str(tmp_path / "given.xml")
+    assert m.opt.timestep == pytest.approx(0.001)
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "my_upper") >= 0
+    # the file's own actuator drives j1; bbd added one for j2 with the configured gains
+    assert m.actuator_gainprm[sim.index["j1"].actuator, 0] == pytest.approx(77.0)
+    added = sim.index["j2"].actuator
+    assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, added) == "bbd_j2"
+    assert m.actuator_gainprm[added, 0] == pytest.approx(31.0)
+    assert tuple(m.actuator_forcerange[added]) == pytest.approx((-20.0, 20.0))
+    assert "bbd_j2" in export_mjcf(topo, SimulationConfig(mjcf="given.xml"), acts,
+                                   robot_dir=tmp_path)
+
+
+def test_given_mjcf_missing_joints_are_named(tmp_path: Path) -> None:
+    (tmp_path / "given.xml").write_text(GIVEN.replace('name="j2"', 'name="slider"'))
+    topo, acts = _two_link()
+    with pytest.raises(ConfigError) as err:
+        load_model(topo, SimulationConfig(mjcf="given.xml"), acts, tmp_path)
+    assert "j2" in err.value.message and "slider" in err.value.message
+    assert err.value.path == "simulation.mjcf"
+
+
+def test_given_mjcf_that_does_not_exist_or_load(tmp_path: Path) -> None:
+    topo, acts = _two_link()
+    with pytest.raises(ConfigError, match="no such file"):
+        load_model(topo, SimulationConfig(mjcf="nope.xml"), acts, tmp_path)
+    (tmp_path / "bad.xml").write_text("<mujoco><worldbody><body></mujoco>")
+    with pytest.raises(ConfigError, match="cannot load"):
+        load_model(topo, SimulationConfig(mjcf="bad.xml"), acts, tmp_path)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.tuples(*[st.floats(-math.pi, math.pi)] * 3))
+def test_rpy_quaternion_is_urdf_fixed_axis_xyz(rpy: tuple[float, float, float]) -> None:
+    quat = np.asarray(rpy_to_quat(rpy))
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    assert mat.reshape(3, 3) == pytest.approx(_rpy_matrix(rpy), abs=1e-9)
