@@ -9,6 +9,8 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bbd.config import BusConfig
 from bbd.errors import BbdError, BusFault, ErrorKind
@@ -569,3 +571,36 @@ def test_two_chips_share_one_adapter(make_actuator: MakeActuator, arun: Run,
         assert b.is_off(0)
 
     arun(body)
+
+
+@settings(max_examples=60, deadline=None)
+@given(goal=st.floats(-10, 10), lower=st.floats(-3, 0), span=st.floats(0.1, 4),
+       min_us=st.floats(500, 1400), width=st.floats(200, 1500), reverse=st.booleans())
+def test_any_goal_lands_inside_the_calibrated_pulse_range(
+        goal: float, lower: float, span: float, min_us: float, width: float,
+        reverse: bool) -> None:
+    """The hooks called in order on this thread (no loop needed): whatever
+    the goal, the chip drives the calibrated pulse of the clamped goal."""
+    from bbd.config import ActuatorConfig
+    from drivers.base import Actuator
+    from drivers.pca9685.emulator import FakeI2C
+
+    act = Actuator(name="j", joint="j", lower=lower, upper=lower + span, config=ActuatorConfig(
+        bus="b", joint="j", id=3, min_us=min_us, max_us=min_us + width, reverse=reverse))
+    dev = FakePCA9685()
+    bus = PCA9685Bus("b", BusConfig(driver="pca9685", port="1"), [act],
+                     smbus_factory=FakeI2C(dev, port=1).open)
+    bus.open()
+    bus.torque(True)
+    bus.write({"j": goal}, {"j": None})
+    clamped = min(max(goal, lower), lower + span)
+    frac = (clamped - lower) / span
+    want = min_us + (1 - frac if reverse else frac) * width
+    tick_us = 1e6 / (bus.frequency * 4096)
+    assert dev.pulse_us(3) == pytest.approx(want, abs=tick_us / 2 + 1e-6)
+    assert min_us - tick_us <= dev.pulse_us(3) <= min_us + width + tick_us
+    assert bus.read()["j"].position == pytest.approx(clamped)
+    bus.torque(False)
+    assert dev.is_off(3)
+    bus.close()
+    assert dev.violations == []

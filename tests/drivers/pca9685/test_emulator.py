@@ -13,20 +13,26 @@ from drivers.pca9685.table import Mode1, Reg, led_base
 ADDR = 0x40
 
 
-def configured(osc_hz: float = 25e6) -> tuple[FakePCA9685, FakeI2C]:
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def configured(osc_hz: float = 25e6, clock: Clock | None = None) -> tuple[FakePCA9685, FakeI2C]:
     """A chip taken through the frequency sequence, AI on, by hand."""
-    dev = FakePCA9685(ADDR, osc_hz=osc_hz, clock=lambda: clock[0])
+    clk = clock or Clock()
+    dev = FakePCA9685(ADDR, osc_hz=osc_hz, clock=clk)
     i2c = FakeI2C(dev)
     h = i2c.open("/dev/i2c-1")
     for step in codec.frequency_sequence(h.read_byte_data(ADDR, Reg.MODE1), 121):
         if isinstance(step, codec.Delay):
-            clock[0] += step.seconds
+            clk.t += step.seconds
         else:
             h.write_byte_data(ADDR, step.register, step.data[0])
     return dev, i2c
-
-
-clock = [0.0]
 
 
 def test_power_on_state() -> None:
@@ -62,7 +68,8 @@ def test_restart_too_soon_after_wake_is_flagged() -> None:
 
 
 def test_outputs_halt_when_slept_and_resume_on_restart() -> None:
-    dev, i2c = configured()
+    clock = Clock()
+    dev, i2c = configured(clock=clock)
     h = i2c.open(1)
     h.write_i2c_block_data(ADDR, led_base(0), list(codec.Channel(0, 307).encode()))
     assert dev.pulse_us(0) == pytest.approx(1500, abs=3)
@@ -70,7 +77,7 @@ def test_outputs_halt_when_slept_and_resume_on_restart() -> None:
     assert dev.pulse_us(0) == 0.0
     h.write_byte_data(ADDR, Reg.MODE1, 0x21)
     assert dev.pulse_us(0) == 0.0, "halted until RESTART"
-    clock[0] += 0.001
+    clock.t += 0.001
     h.write_byte_data(ADDR, Reg.MODE1, 0xA1)
     assert dev.pulse_us(0) == pytest.approx(1500, abs=3)
     assert not h.read_byte_data(ADDR, Reg.MODE1) & Mode1.RESTART
