@@ -146,6 +146,7 @@ class MujocoBus(Bus):
         self._vmax = np.full(n, np.inf)
         self._setpoint = np.zeros(n)
         self._spvel = np.zeros(n)  # setpoint velocity of the profile
+        self._moving = False  # some setpoint is not on its goal yet
         self._accel = np.full(n, np.inf)
         self._gains: tuple[Any, Any] | None = None  # saved gainprm/biasprm rows
         self._gains_on = False
@@ -243,6 +244,7 @@ class MujocoBus(Bus):
                 v = limit
             self._vmax[i] = abs(v) if v is not None and v > 0 else math.inf
             self._accel[i] = self._vmax[i] / ACCEL_TIME
+        self._moving = True
 
     def torque(self, on: bool) -> None:
         if on:
@@ -250,6 +252,7 @@ class MujocoBus(Bus):
             # the servo starts from where the joint is, never from a stale setpoint
             self._setpoint[:] = self._data.qpos[self._qadr]
             self._spvel[:] = 0.0
+            self._moving = True
             self._torque_on()
         else:
             self._torque_off()
@@ -532,6 +535,8 @@ class MujocoBus(Bus):
         arrive = (np.abs(err) <= np.abs(move) + 1e-12) | np.isinf(self._vmax)
         self._setpoint += np.where(arrive, err, move)
         self._spvel[arrive] = 0.0
+        # every servo on its goal: nothing to profile until the next write
+        self._moving = not bool(arrive.all())
 
     def _physics_tick(self) -> None:
         assert self.sim is not None
@@ -542,7 +547,8 @@ class MujocoBus(Bus):
             if self._estop.is_set() and self._gains_on:
                 self._torque_off()
             if self._gains_on:
-                self._profile_step()
+                if self._moving:
+                    self._profile_step()
             else:
                 # limp: the setpoint follows the joint, so arming starts from here
                 self._setpoint[:] = d.qpos[self._qadr]
