@@ -84,7 +84,8 @@ def start(workdir: Path) -> Iterator[Any]:
     def factory(*args: str, abstract: bool = False, loop: str = "asyncio",
                 watchdog_usec: int | None = WATCHDOG_USEC, watchdog_pid: int | None = None,
                 robot: Path = ROBOT, activated: socket.socket | None = None,
-                extra_env: dict[str, str] | None = None) -> Bbd:
+                extra_env: dict[str, str] | None = None,
+                entry: tuple[str, ...] = ("-m", "bbd")) -> Bbd:
         nl = NotifyListener(abstract=abstract) if abstract else \
             NotifyListener(workdir / f"notify{len(started)}.sock")
         sock = str(workdir / "bbd.sock")
@@ -93,7 +94,7 @@ def start(workdir: Path) -> Iterator[Any]:
         env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO)])
         env.update(nl.env(watchdog_usec=watchdog_usec, watchdog_pid=watchdog_pid))
         env.update(extra_env or {})
-        cmd = ["-m", "bbd", "--robot", str(robot), "--socket", sock, "--loop", loop,
+        cmd = [*entry, "--robot", str(robot), "--socket", sock, "--loop", loop,
                "--log-level", "debug", *args]
         log = workdir / f"bbd{len(started)}.log"
         with open(log, "wb") as out:
@@ -283,3 +284,56 @@ def test_check_config_is_usable_as_exec_start_pre(workdir: Path) -> None:
                        capture_output=True, text=True, env=env, timeout=60, check=False)
     assert r.returncode != 0
     assert str(bad) in r.stderr and "result_tll" in r.stderr
+
+
+def test_sigterm_during_an_armed_move_ends_disarmed_within_the_stop_timeout(
+    start: Any,
+) -> None:
+    pytest.importorskip("mujoco")
+    bbd = start("--sim", robot=REPO / "etc" / "robots" / "so101.toml")
+    ready = bbd.ready()
+    assert ready.fields["STATUS"].startswith("so101: disarmed"), ready.raw
+    with bbd.client() as c:
+        c.run("arm")
+        moving = c.execute("move_to", {"positions": {"shoulder_pan": 1.5, "elbow_flex": -1.2}})
+        assert c.yield_(moving) is None  # still on its way when SIGTERM lands
+        armed = bbd.notify.wait_for("STATUS=", 5, after=ready, proc=bbd.proc)
+        t0 = time.monotonic()
+        assert bbd.stop() == 0, bbd.logs()  # within TimeoutStopSec, else stop() fails
+    elapsed = time.monotonic() - t0
+    assert elapsed < STOP_TIMEOUT
+    stopping = bbd.notify.wait_for("STOPPING=1", 1)
+    after = [m.fields["STATUS"] for m in bbd.notify.messages[stopping.index:]
+             if "STATUS" in m.fields]
+    # The last state systemd heard is the robot's final state: disarmed.
+    before = [m.fields["STATUS"] for m in bbd.notify.messages[:stopping.index]
+              if "STATUS" in m.fields]
+    assert before[-1].startswith("so101: idle"), before  # armed when SIGTERM came
+    assert any(s.startswith("so101: disarming") for s in after), after
+    assert after[-1].startswith("so101: disarmed"), (armed.raw, after)
+
+
+def test_a_hung_bus_thread_is_a_handled_failure(start: Any, workdir: Path) -> None:
+    """A bus thread stuck inside a call: detected, the robot disarmed (or in
+    error), the bus marked down; the loop is fine, so the watchdog keeps being fed (DESIGN.md
+    "Threads and loops": handled failures do not restart the daemon), and
+    SIGTERM still ends the process within TimeoutStopSec."""
+    trigger = workdir / "hang"
+    bbd = start(robot=HERE / "robots" / "hang.toml", entry=(str(HERE / "bbd_hang_driver.py"),),
+                extra_env={"BBD_TEST_HANG": str(trigger)})
+    ready = bbd.ready()
+    assert ready.fields["STATUS"] == "hangbot: disarmed, 1 bus up", ready.raw
+    with bbd.client() as c:
+        c.run("arm")
+        armed = bbd.notify.wait_for("STATUS=hangbot: idle, 1 bus up", 5, proc=bbd.proc)
+        trigger.touch()  # the next read() never returns
+        # This driver has no emergency torque-off path, so the disarm of the
+        # wedged bus cannot be confirmed: `error`, as DESIGN.md "Safety" says.
+        down = bbd.notify.wait_for("STATUS=hangbot: error, down 1", 10, after=armed,
+                                   proc=bbd.proc)
+        assert c.state().safety == "error"
+    ping = down
+    for _ in range(3):
+        ping = bbd.notify.wait_for("WATCHDOG=1", 5, after=ping, proc=bbd.proc)
+    assert "hardware fault" in bbd.logs()
+    assert bbd.stop() == 0, bbd.logs()
