@@ -397,6 +397,21 @@ def export_mjcf(
     return str(spec.to_xml())
 
 
+def export_robot_mjcf(robot: Any) -> str:
+    """`export_mjcf` for a loaded robot (`bbd.config.load_robot`): what
+    ``bbd --export-mjcf FILE`` writes.
+
+    Example::
+
+        Path("so101.xml").write_text(export_robot_mjcf(load_robot("so101.toml")))
+    """
+    from bbd.hardware import resolve_actuators  # late: bbd.hardware imports drivers
+
+    robot_dir = Path(robot.source).parent if getattr(robot, "source", None) else None
+    return export_mjcf(robot.topology, robot.simulation or SimulationConfig(),
+                       resolve_actuators(robot), robot_dir=robot_dir, name=robot.name)
+
+
 def load_model(
     topology: Topology,
     simulation: SimulationConfig,

@@ -32,6 +32,7 @@ from drivers.base import Actuator
 from drivers.mujoco.mjcf import SERVO_MODELS, export_mjcf, generate_mjcf, load_model, rpy_to_quat
 
 EXAMPLES = ("so101", "wx200", "pantilt")
+ROBOTS = Path(__file__).resolve().parents[3] / "etc" / "robots"
 
 
 def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
@@ -245,3 +246,18 @@ def test_rpy_quaternion_is_urdf_fixed_axis_xyz(rpy: tuple[float, float, float]) 
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, quat)
     assert mat.reshape(3, 3) == pytest.approx(_rpy_matrix(rpy), abs=1e-9)
+
+
+def test_module_command_writes_the_model_bbd_sim_runs(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    from drivers.mujoco.__main__ import main
+
+    out = tmp_path / "so101.xml"
+    assert main([str(ROBOTS / "so101.toml"), "-o", str(out)]) == 0
+    model = mujoco.MjModel.from_xml_path(str(out))
+    assert model.nu == 6
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "wrist_roll") >= 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[simulation]\nmjcf = "missing.xml"\n')
+    assert main([str(bad)]) == 2
+    assert "missing.xml" in capsys.readouterr().err
