@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -36,7 +37,8 @@ def actuator(joint: str, servo_id: int, *, zero: int | None = None, reverse: boo
 
 def bus_config(port: str, **kw: Any) -> BusConfig:
     kw.setdefault("rate_hz", 100.0)
-    kw.setdefault("timeout_ms", 5.0)
+    # generous: the emulator shares this process (and 2 busy cores) with the bus
+    kw.setdefault("timeout_ms", 25.0)
     return BusConfig(driver="feetech", port=port, **kw)
 
 
@@ -75,6 +77,16 @@ class Harness:
 
     async def stop(self) -> None:
         await asyncio.to_thread(self.bus.stop)
+
+
+@pytest.fixture(autouse=True)
+def _switch_interval() -> Iterator[None]:
+    """What the daemon sets at startup (DESIGN "Threads and loops"): the bus
+    thread and the emulator thread hand the GIL over quickly."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    yield
+    sys.setswitchinterval(old)
 
 
 def _holds(cond: Callable[[], object]) -> bool:
@@ -118,6 +130,20 @@ def make_harness(link: PtyLink, actuators: list[Actuator]) -> Iterator[MakeHarne
         h = Harness(FeetechBus("arm", bus_config(link.path, **kw), acts or actuators))
         made.append(h)
         return h
+
+    yield make
+    for h in made:
+        h.bus.stop()
+
+
+@pytest.fixture
+def wrap() -> Iterator[Callable[[FeetechBus], Harness]]:
+    """`wrap(bus)` -> a Harness around a bus built by the test (stopped at teardown)."""
+    made: list[Harness] = []
+
+    def make(bus: FeetechBus) -> Harness:
+        made.append(Harness(bus))
+        return made[-1]
 
     yield make
     for h in made:

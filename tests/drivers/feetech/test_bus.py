@@ -597,3 +597,30 @@ def test_duplicate_ids_are_refused_at_construction(make_actuator: Callable[..., 
     with pytest.raises(BbdError, match="also used by a"):
         FeetechBus("arm", BusConfig(driver="feetech", port="/dev/null"),
                    [make_actuator("a", 1), make_actuator("b", 1)])
+
+
+def test_scs_servos_big_endian_without_sync_read(make_actuator: Callable[..., Actuator],
+                                                 wrap: Any, tmp_path: Any) -> None:
+    from bbd.config import BusConfig
+
+    tick = 2 * math.pi / 1229
+    acts = [make_actuator("a", 1, model="scs0009", lower=-2.0, upper=2.0),
+            make_actuator("b", 2, model="scs0009", lower=-2.0, upper=2.0)]
+    chain = FeetechChain({1: "scs0009", 2: "scs0009"}, positions={1: 300})
+
+    async def main() -> None:
+        with PtyLink(chain, link=tmp_path / "ttySCS") as link:
+            h = wrap(FeetechBus("arm", BusConfig(driver="feetech", port=link.path), acts))
+            await started(h)
+            await h.until(lambda: h.latest["a"].position == pytest.approx((300 - 512) * tick))
+            await h.bus.arm()
+            h.bus.set_goals({"a": 0.5})
+            await h.until(lambda: chain.get(1, Reg.PRESENT_POSITION) == 512 + round(0.5 / tick))
+            await h.until(lambda: h.latest["a"].position == pytest.approx(
+                round(0.5 / tick) * tick))
+            assert chain.get(2, Reg.PRESENT_POSITION) == 512
+            codes = {p.code for p in frames(link)}
+            assert Instruction.READ in codes and Instruction.SYNC_READ not in codes
+            await h.stop()
+
+    asyncio.run(main())
