@@ -18,6 +18,7 @@ from bbd.config import load_robot
 from bbd.examples import Poses
 from bbd.hardware import Hardware, SimOptions, build_hardware, resolve_actuators
 from bbd.runtime import Runtime
+from drivers.base import Sample
 from drivers.mujoco.bus import MujocoBus
 from drivers.mujoco.testing import make_bus, running
 
@@ -69,7 +70,11 @@ def test_example_robot_simulates_through_its_demo_poses(
         example: Callable[[str], Any], name: str) -> None:
     robot = load_robot(ROBOTS / f"{name}.toml")
     tol = robot.commands["demo"].options["tolerance"]
+    assert robot.simulation is not None
     rate = int(robot.simulation.rate_hz)
+
+    def at(pose: dict[str, float]) -> Callable[[dict[str, Sample]], bool]:
+        return lambda s: all(abs(s[j].position - v) <= tol for j, v in pose.items())
 
     async def main() -> None:
         async with running(make_bus(robot)) as sim:
@@ -80,9 +85,7 @@ def test_example_robot_simulates_through_its_demo_poses(
             await sim.bus.arm()
             for pose in demo_poses(robot):
                 sim.bus.set_goals(pose)
-                await sim.run_until(
-                    lambda s, p=pose: all(abs(s[j].position - v) <= tol for j, v in p.items()),
-                    max_ticks=5 * rate)
+                await sim.run_until(at(pose), max_ticks=5 * rate)
             assert sim.faults == []
             await sim.bus.disarm()
             snap = await sim.run(1)
@@ -128,8 +131,8 @@ def test_demo_command_runs_every_pose_with_real_physics() -> None:
     async def main() -> None:
         async with sim_runtime("so101") as (runtime, _hw, bus):
             arm = await runtime.execute("arm")
-            outcome = await runtime.wait(arm, timeout=10)
-            assert outcome.ok, outcome
+            armed = await runtime.wait(arm, timeout=10)
+            assert armed.ok, armed
             demo = await runtime.execute("demo")
             await pump(bus, lambda: runtime.poll(demo) is not None, max_ticks=3000)
             outcome = runtime.poll(demo)
