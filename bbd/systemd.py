@@ -29,6 +29,7 @@ Example (the daemon's life cycle)::
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import logging
 import os
@@ -36,7 +37,7 @@ import socket
 import stat
 import threading
 import time
-from collections.abc import Callable, Mapping, MutableMapping
+from collections.abc import AsyncIterator, Callable, Mapping, MutableMapping
 from enum import StrEnum
 
 from bbd.errors import BbdError, ErrorKind
@@ -373,6 +374,41 @@ async def feed_watchdog(
         else:
             log.debug("unhealthy: WATCHDOG=1 withheld")
         await asyncio.sleep(period)
+
+
+@contextlib.asynccontextmanager
+async def extend_timeout_while(
+    notifier: Notifier, seconds: float, *, limit: float | None = None
+) -> AsyncIterator[None]:
+    """Keep asking systemd for `seconds` more while the body runs (a slow disarm).
+
+    Sends ``EXTEND_TIMEOUT_USEC`` for `seconds` at once, then every
+    `seconds` / 2 until the body ends, for at most `limit` seconds in all
+    (None: as long as the body runs, so the body must be bounded itself, as
+    disarm hooks are by their timeouts). systemd honours it while the unit is
+    starting or stopping; a no-op off systemd.
+
+    Example::
+
+        notifier.stopping()
+        async with extend_timeout_while(notifier, 5.0, limit=30.0):
+            await runtime.shutdown()        # cancels commands, disarms
+    """
+    async def keep_extending() -> None:
+        loop = asyncio.get_running_loop()
+        end = None if limit is None else loop.time() + limit
+        while end is None or loop.time() < end:
+            notifier.extend_timeout(seconds)
+            await asyncio.sleep(seconds / 2)
+
+    task = asyncio.get_running_loop().create_task(keep_extending()) if notifier.enabled \
+        else None
+    try:
+        yield
+    finally:
+        if task is not None:
+            task.cancel()
+            await asyncio.wait([task])  # a cancel of our caller still propagates
 
 
 # --- socket activation -------------------------------------------------------

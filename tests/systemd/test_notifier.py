@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from bbd.systemd import Notifier, feed_watchdog
+from bbd.systemd import Notifier, extend_timeout_while, feed_watchdog
 from bbd.testing.notify import NotifyListener
 
 
@@ -233,3 +233,40 @@ def test_feed_watchdog_stops_while_the_loop_is_blocked(listener: NotifyListener)
 
 def test_feed_watchdog_returns_when_watchdog_is_off() -> None:
     asyncio.run(asyncio.wait_for(feed_watchdog(Notifier(None), lambda: True), 1))
+
+
+def test_extend_timeout_while_repeats_until_the_body_ends(listener: NotifyListener) -> None:
+    n = Notifier.from_env(listener.env())
+    counts: dict[str, int] = {}
+
+    async def main() -> None:
+        async with extend_timeout_while(n, 0.01):  # every 5 ms
+            await asyncio.sleep(0.05)  # the slow disarm
+        counts["at_exit"] = n.sent
+        await asyncio.sleep(0.03)
+        counts["later"] = n.sent
+
+    asyncio.run(main())
+    assert counts["at_exit"] >= 2  # the first at once, more while the body ran
+    assert counts["later"] == counts["at_exit"]  # nothing after the body ended
+    msg = listener.wait_for("EXTEND_TIMEOUT_USEC=10000", 5)
+    assert msg.index == 0
+
+
+def test_extend_timeout_while_respects_its_limit(listener: NotifyListener) -> None:
+    n = Notifier.from_env(listener.env())
+
+    async def main() -> None:
+        async with extend_timeout_while(n, 0.01, limit=0.0):
+            await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+    assert n.sent == 0  # a zero budget sends nothing, however long the body runs
+
+
+def test_extend_timeout_while_is_a_no_op_off_systemd() -> None:
+    async def main() -> str:
+        async with extend_timeout_while(Notifier(None), 1.0):
+            return "ran"
+
+    assert asyncio.run(main()) == "ran"
