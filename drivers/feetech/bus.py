@@ -319,12 +319,21 @@ class FeetechBus(Bus):
                   check: bool = True) -> list[Packet]:
         """Send `packet` and collect one status with `length` params from each id
         in `expect`, in order. A missing, corrupt or wrong-sized reply is a
-        transient `BusFault` naming the servo; a dead port a fatal one."""
+        transient `BusFault` naming the servo; a dead port a fatal one.
+
+        `timeout_ms` counts from the request and again from each status that
+        arrives: servos answer a sync read one after another, each after its
+        own return delay, so a fixed window would be too short for six servos
+        or too long for one missing one.
+        """
         self._parser.clear()
         self._send(packet)
         ser = self._port()
-        wire = 10.0 / self.config.baudrate * (len(packet) + len(expect) * (6 + length))
-        deadline = time.monotonic() + self.config.timeout_ms / 1000.0 + wire
+        byte_s = 10.0 / self.config.baudrate
+        gap = self.config.timeout_ms / 1000.0
+        start = time.monotonic()
+        deadline = start + gap + byte_s * (len(packet) + 6 + length)
+        last = start + (gap + byte_s * (6 + length)) * len(expect) + byte_s * len(packet)
         got: list[Packet] = []
         while len(got) < len(expect):
             want = expect[len(got)]
@@ -355,6 +364,7 @@ class FeetechBus(Bus):
                 if check:
                     self._check_status(item)
                 got.append(item)
+                deadline = min(last, time.monotonic() + gap + byte_s * (6 + length))
         return got
 
     def _check_status(self, status: Packet) -> None:

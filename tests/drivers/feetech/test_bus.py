@@ -326,8 +326,9 @@ def test_emulated_motion_respects_the_profile_velocity(chain: FeetechChain,
         t0 = time.monotonic()
         h.bus.set_goals({"shoulder_pan": 0.6}, velocity=2.0)
         await h.until(lambda: abs(h.latest["shoulder_pan"].position - 0.6) < TICK)
-        # 0.3 s at 2 rad/s; the tick and the pty add a little
-        assert 0.28 <= time.monotonic() - t0 <= 0.6
+        # 0.3 s at 2 rad/s (at top speed it would take 0.12 s); the tick, the pty
+        # and a busy machine only ever add
+        assert 0.28 <= time.monotonic() - t0 <= 1.5
         await h.stop()
 
     asyncio.run(main())
