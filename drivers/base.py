@@ -42,6 +42,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future as ThreadFuture
+from concurrent.futures import InvalidStateError
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -160,6 +161,7 @@ class Bus(abc.ABC):
             queue.SimpleQueue()
         )
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set by `call`: an operation is queued
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._on_state: StateSink | None = None
@@ -209,11 +211,15 @@ class Bus(abc.ABC):
     def pace(self, deadline: float) -> float:
         """Wait until the next tick's `deadline` (monotonic) and return the
         time now. Simulation overrides this for fast and lockstep modes."""
-        now = time.monotonic()
-        if deadline > now:
-            time.sleep(deadline - now)
+        # Wait on an event, not a plain sleep: a queued operation (a disarm
+        # above all) runs at once instead of waiting out the rest of the tick.
+        while True:
             now = time.monotonic()
-        return now
+            if now >= deadline:
+                return now
+            if self._wake.wait(deadline - now):
+                self._wake.clear()
+                self._run_ops()
 
     # ---- loop side ---------------------------------------------------------------------
 
@@ -271,6 +277,7 @@ class Bus(abc.ABC):
         if not self.alive():
             raise BusFault(self.name, "bus thread is not running", fault="down")
         self._ops.put((fn, fut))
+        self._wake.set()
         return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
 
     async def arm(self, timeout: float = 2.0) -> None:
@@ -314,11 +321,13 @@ class Bus(abc.ABC):
         fut: ThreadFuture[None] = ThreadFuture()
 
         def run() -> None:
-            try:
-                self.emergency_stop()
-                fut.set_result(None)
-            except BaseException as e:
-                fut.set_exception(e)
+            # the awaiting side may have timed out and cancelled `fut` already
+            with contextlib.suppress(InvalidStateError):
+                try:
+                    self.emergency_stop()
+                    fut.set_result(None)
+                except BaseException as e:
+                    fut.set_exception(e)
 
         threading.Thread(target=run, name=f"estop-{self.name}", daemon=True).start()
         try:
@@ -393,16 +402,7 @@ class Bus(abc.ABC):
         consecutive_failures = 0
         while not self._stop.is_set():
             deadline += self.period
-            while True:
-                try:
-                    fn, fut = self._ops.get_nowait()
-                except queue.Empty:
-                    break
-                if fut.set_running_or_notify_cancel():
-                    try:
-                        fut.set_result(fn())
-                    except BaseException as e:
-                        fut.set_exception(e)
+            self._run_ops()
             t0 = time.thread_time()
             try:
                 with self._lock:
@@ -439,6 +439,20 @@ class Bus(abc.ABC):
                 missed = int(late / self.period)
                 self.stats.missed_ticks += missed
                 deadline += missed * self.period
+
+    def _run_ops(self) -> None:
+        """Answer every queued one-off operation (bus thread only)."""
+        while True:
+            try:
+                fn, fut = self._ops.get_nowait()
+            except queue.Empty:
+                return
+            # once running, the future cannot be cancelled, so set_* is safe
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn())
+                except BaseException as e:
+                    fut.set_exception(e)
 
     def _hand_off(self, samples: dict[str, Sample]) -> None:
         with self._lock:
