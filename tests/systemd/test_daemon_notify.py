@@ -6,6 +6,7 @@ LISTEN_FDS where it matters) and drives it through its socket and signals.
 
 from __future__ import annotations
 
+import importlib.util
 import itertools
 import os
 import shutil
@@ -337,3 +338,32 @@ def test_a_hung_bus_thread_is_a_handled_failure(start: Any, workdir: Path) -> No
         ping = bbd.notify.wait_for("WATCHDOG=1", 5, after=ping, proc=bbd.proc)
     assert "hardware fault" in bbd.logs()
     assert bbd.stop() == 0, bbd.logs()
+
+
+SANDBOX = HERE / "sandbox.py"
+
+
+def test_daemon_runs_under_the_units_seccomp_rules(start: Any) -> None:
+    """bbd under MemoryDenyWriteExecute=, SystemCallFilter=@system-service
+    (EPERM) and RestrictAddressFamilies=AF_UNIX as systemd/bbd.service sets
+    them: it starts, serves, simulates a move and stops cleanly."""
+    spec = importlib.util.spec_from_file_location("bbd_sandbox", SANDBOX)
+    assert spec is not None and spec.loader is not None
+    sandbox = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sandbox)
+    if (why := sandbox.available()) is not None:
+        pytest.skip(why)
+    pytest.importorskip("mujoco")
+    bbd = start("--sim", robot=REPO / "etc" / "robots" / "so101.toml", loop="uvloop",
+                entry=(str(SANDBOX), str(REPO / "systemd" / "bbd.service"),
+                       sys.executable, "-m", "bbd"))
+    ready = bbd.ready()
+    assert ready.pid == bbd.proc.pid
+    with bbd.client() as c:
+        c.run("arm")
+        out = c.execute_wait("move_to", {"positions": {"shoulder_pan": 0.3}}, timeout=20)
+        assert out.ok, out
+        c.run("disarm")
+    bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)
+    assert bbd.stop() == 0, bbd.logs()
+    assert "Operation not permitted" not in bbd.logs()

@@ -22,8 +22,8 @@ REPO = Path(__file__).resolve().parents[2]
 SD = REPO / "systemd"
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze not installed")
-MDWE = Path(__file__).with_name("mdwe.py")
-SECURITY_MAX = 1.5  # the exposure score recorded in systemd/README.md is 1.0
+SANDBOX = Path(__file__).with_name("sandbox.py")
+SECURITY_MAX = 1.0  # the exposure score recorded in systemd/README.md is 0.6
 
 
 def parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:
@@ -265,14 +265,41 @@ def test_install_dry_run_prints_and_touches_nothing(tmp_path: Path) -> None:
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.skipif(os.uname().machine != "x86_64", reason="seccomp emulation is x86-64")
-def test_interpreter_and_extensions_survive_memory_deny_write_execute() -> None:
+def _sandbox_unavailable() -> str | None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bbd_sandbox", SANDBOX)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    why: str | None = mod.available()
+    return why
+
+
+SANDBOX_MISSING = _sandbox_unavailable()
+
+
+@pytest.mark.skipif(SANDBOX_MISSING is not None, reason=str(SANDBOX_MISSING))
+def test_interpreter_and_extensions_survive_the_units_seccomp_rules() -> None:
+    """MemoryDenyWriteExecute=, SystemCallFilter= and RestrictAddressFamilies=
+    as systemd would install them (tests/systemd/sandbox.py)."""
     probe = """
 import asyncio, mmap, sys
 try:
     mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
     sys.exit("filter not active")
 except PermissionError:
+    pass
+import os, socket
+try:
+    os.chroot("/")                    # not in @system-service
+    sys.exit("syscall filter not active")
+except PermissionError:
+    pass
+try:
+    socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sys.exit("address family filter not active")
+except OSError:
     pass
 import ctypes, msgspec, serial, smbus2, dynamixel_sdk, uvloop
 import bbd.systemd, bbd.errors, bbd.messages, bbd.robot
@@ -292,7 +319,8 @@ else:
     mujoco.mj_step(m, d, nstep=100)
 print("survived")
 """
-    r = subprocess.run([sys.executable, str(MDWE), sys.executable, "-c", probe],
+    r = subprocess.run([sys.executable, str(SANDBOX), str(SD / "bbd.service"),
+                        sys.executable, "-c", probe],
                        capture_output=True, text=True, timeout=60, check=False,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert r.returncode == 0 and r.stdout.strip() == "survived", r.stderr
