@@ -57,7 +57,7 @@ import numpy as np
 from bbd.config import BusConfig, SimulationConfig
 from bbd.errors import BbdError, BusFault, ConfigError, ErrorKind
 from bbd.robot import Topology
-from drivers.base import Actuator, Bus, Sample
+from drivers.base import Actuator, Bus, FaultSink, Sample, StateSink, StatusSink
 from drivers.mujoco.mjcf import SimModel, load_model
 
 log = logging.getLogger("bbd.sim")
@@ -67,6 +67,8 @@ T = TypeVar("T")
 #: time the motion profile takes to reach its cruise velocity (s): the
 #: acceleration is velocity / ACCEL_TIME, like a servo's profile acceleration
 ACCEL_TIME = 0.05
+#: most ticks of physics a late real-time tick catches up on (then time is lost)
+MAX_CATCHUP = 25
 
 
 class Fault(StrEnum):
@@ -158,6 +160,8 @@ class MujocoBus(Bus):
         self._locks: dict[int, float] = {}  # row -> locked qpos (bus thread only)
         self._locks_version = 0
         self._sim_time = 0.0
+        #: physics ticks run to catch up after late ticks (real time and speed F)
+        self.stats_catchup = 0
         self._clock: tuple[float, float] | None = None  # (virtual t0, wall t0)
         # lockstep bookkeeping, under _cond
         self._cond = threading.Condition()
@@ -184,9 +188,9 @@ class MujocoBus(Bus):
     def start(
         self,
         loop: asyncio.AbstractEventLoop,
-        on_state: Any,
-        on_fault: Any,
-        on_status: Any = None,
+        on_state: StateSink,
+        on_fault: FaultSink,
+        on_status: StatusSink | None = None,
     ) -> None:
         # A restart must never let two threads touch the one MjData: open() waits
         # for the previous thread.
@@ -284,7 +288,16 @@ class MujocoBus(Bus):
         if wall_deadline > now:
             time.sleep(wall_deadline - now)
             now = time.monotonic()
-        return v0 + (now - w0) * self.speed
+        virtual_now = v0 + (now - w0) * self.speed
+        behind = int((virtual_now - deadline) / self.period)
+        if behind > 0:
+            # Late (a loaded machine): the base loop skips the ticks it missed, so
+            # simulate them now, or simulated time would fall behind the wall
+            # clock for good. Past MAX_CATCHUP ticks the lost time stays lost.
+            for _ in range(min(behind, MAX_CATCHUP)):
+                self._physics_tick()
+            self.stats_catchup += min(behind, MAX_CATCHUP)
+        return virtual_now
 
     # ---- lockstep ------------------------------------------------------------------------
 

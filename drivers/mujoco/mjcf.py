@@ -14,7 +14,8 @@ exactly what the simulation runs and MuJoCo's viewer can open it:
   the chain;
 - one `<position>` actuator per bbd actuator: kp/kv from the actuator config,
   else ``[simulation]`` kp/kv; forcerange from the joint's effort limit;
-- gravity, the implicit-fast integrator and a floor.
+- gravity, the implicit-fast integrator and a floor that collision shapes
+  (only those: visual shapes and bones never touch anything) rest on.
 
 Servo models the simulation knows (`SERVO_MODELS`) supply what a robot file
 does not say: the reflected rotor inertia (armature) and gearbox friction.

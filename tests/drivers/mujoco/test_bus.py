@@ -10,6 +10,7 @@ import asyncio
 import math
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -23,6 +24,7 @@ POSE = {"shoulder_pan": 0.6, "shoulder_lift": -0.5, "elbow_flex": 0.7,
         "wrist_flex": -0.4, "wrist_roll": 1.0, "gripper": 0.8}
 TOL = 0.02
 RATE = 100  # so101 [simulation] rate_hz
+ROBOT_DIR = Path(__file__).resolve().parents[3] / "etc" / "robots"
 
 
 def near(snap: dict[str, Any], goals: dict[str, float], tol: float = TOL) -> bool:
@@ -298,6 +300,27 @@ def test_real_time_pacing_ratio_is_one(so101: Any) -> None:
     asyncio.run(main())
 
 
+def test_real_time_catches_up_after_a_late_tick(so101: Any) -> None:
+    """A tick 150 ms late (here: a stall) must not leave simulated time behind
+    the wall clock for good: the missed physics is run on the next tick."""
+
+    async def main() -> None:
+        async with running(make_bus(so101, lockstep=False)) as sim:
+            bus = sim.bus
+            await asyncio.to_thread(wait_until, lambda: bus.sim_time > 0.05)
+            s0, w0 = bus.sim_time, time.monotonic()
+            bus.inject_fault(Fault.STALL)
+            await asyncio.sleep(0.15)
+            bus.clear_fault(Fault.STALL)
+            await asyncio.sleep(0.15)
+            s1, w1 = bus.sim_time, time.monotonic()
+            assert bus.stats_catchup >= 10
+        ratio = (s1 - s0) / (w1 - w0)
+        assert 0.85 <= ratio <= 1.05, ratio  # without catching up: about 0.5
+
+    asyncio.run(main())
+
+
 def test_speed_factor_runs_faster_than_real_time(so101: Any) -> None:
     async def main() -> None:
         async with running(make_bus(so101, lockstep=False, speed=8.0)) as sim:
@@ -340,5 +363,48 @@ def test_timestep_is_fitted_to_the_bus_period(so101: Any) -> None:
             assert bus.sim is not None
             assert bus.sim.model.opt.timestep == pytest.approx(0.0025)
             assert math.isclose(bus.sim_time, 11 * 0.01, rel_tol=1e-9)
+
+    asyncio.run(main())
+
+
+def test_a_collision_shape_is_stopped_by_the_floor() -> None:
+    """Obstacles are physical: a link's collision shape cannot go through the
+    floor, so a move into it never arrives (what a MoveTo timeout test needs)."""
+    from bbd.config import ActuatorConfig, BusConfig
+    from bbd.robot import (
+        Geometry,
+        GeometryKind,
+        Inertial,
+        Joint,
+        JointType,
+        Limits,
+        Link,
+        Origin,
+        Topology,
+    )
+    from drivers.base import Actuator
+
+    lim = Limits(-2.0, 2.0, 3.0, 5.0)
+    topo = Topology(
+        links={"base": Link("base"),
+               "arm": Link("arm", Inertial(0.2, Origin((0.2, 0.0, 0.0))),
+                           collision=Geometry(GeometryKind.SPHERE, (0.02,),
+                                              origin=Origin((0.2, 0.0, 0.0))))},
+        joints={"j": Joint("j", JointType.REVOLUTE, "base", "arm", Origin((0, 0, 0.1)),
+                           (0, 1, 0), lim)})
+    act = Actuator("j", "j", ActuatorConfig(bus="sim", joint="j", id=1), -2.0, 2.0, 3.0, 5.0)
+    bus = MujocoBus("sim", BusConfig(driver="mujoco"), [act], topology=topo,
+                    simulation=SimulationConfig(kp=50.0, kv=1.0), robot_dir=ROBOT_DIR,
+                    lockstep=True)
+
+    async def main() -> None:
+        async with running(bus) as sim:
+            await bus.arm()
+            bus.set_goals({"j": 1.5})  # swings the tip down through z = 0
+            snap = await sim.run(2 * RATE)
+            # the sphere (r = 2 cm) at 0.2 m rests on the floor 0.1 m below the axis
+            touch = math.asin((0.1 - 0.02) / 0.2)
+            assert snap["j"].position == pytest.approx(touch, abs=0.05)
+            assert abs(snap["j"].effort) > 1.0  # pushing against it
 
     asyncio.run(main())
