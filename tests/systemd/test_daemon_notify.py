@@ -367,3 +367,16 @@ def test_daemon_runs_under_the_units_seccomp_rules(start: Any) -> None:
     bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)
     assert bbd.stop() == 0, bbd.logs()
     assert "Operation not permitted" not in bbd.logs()
+
+
+def test_ready_comes_with_a_bus_marked_down_when_its_adapter_is_missing(start: Any) -> None:
+    """READY=1 waits for every bus handshake *or* the bus being marked down: an
+    unplugged adapter must not keep the unit in "activating" until
+    TimeoutStartSec kills it."""
+    bbd = start(robot=HERE / "robots" / "downbus.toml")
+    ready = bbd.ready()
+    assert ready.fields["STATUS"] == "downbot: disarmed, down 1", ready.raw
+    bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)  # handled: still fed
+    with bbd.client() as c:
+        assert c.state().safety == "disarmed"
+    assert bbd.stop() == 0
