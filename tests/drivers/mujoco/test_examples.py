@@ -167,3 +167,23 @@ def test_cancelled_demo_holds_where_it_was() -> None:
             assert abs(settled - first["shoulder_lift"]) > 0.1  # ...short of the pose
 
     asyncio.run(main())
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_move_to_then_home_with_real_physics(name: str) -> None:
+    async def main() -> None:
+        async with sim_runtime(name) as (runtime, hw, bus):
+            await runtime.wait(await runtime.execute("arm"), timeout=10)
+            pose = demo_poses(runtime.robot)[1]
+            move = await runtime.execute("move_to", {"positions": pose, "tolerance": 0.03})
+            await pump(bus, lambda: runtime.poll(move) is not None, max_ticks=1000)
+            outcome = runtime.poll(move)
+            assert outcome is not None and outcome.ok, outcome
+            home = await runtime.execute("home")
+            await pump(bus, lambda: runtime.poll(home) is not None, max_ticks=1000)
+            outcome = runtime.poll(home)
+            assert outcome is not None and outcome.ok, outcome
+            for joint, sample in hw.joint_states().items():
+                assert abs(sample.position - runtime.robot.topology.joints[joint].home) < 0.05
+
+    asyncio.run(main())
