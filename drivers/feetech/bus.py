@@ -58,6 +58,8 @@ log = logging.getLogger("bbd.bus.feetech")
 DEFAULT_MODEL = "sts3215"
 #: the broadcast torque-off the emergency path sends (and the wire shows)
 ESTOP_PACKET = codec.write(BROADCAST_ID, Reg.TORQUE_ENABLE.reg.address, b"\x00")
+#: status timeout while opening (at least; `timeout_ms` when that is longer)
+HANDSHAKE_TIMEOUT_S = 0.05
 _MAX_SPEED = 0x7FFF  # 15 magnitude bits in Goal Velocity
 
 
@@ -108,6 +110,8 @@ class FeetechBus(Bus):
         self._parser = StreamParser()
         self._estop_fd = -1
         self._estop_lock = threading.Lock()
+        #: status timeout in use (seconds): `timeout_ms`, longer during open
+        self._gap_s = config.timeout_ms / 1000.0
         #: the error bits each servo reported last (read from the loop for stats)
         self.servo_errors: dict[int, StatusError] = {}
         #: replies that did not belong to the request (late ones, mostly)
@@ -128,6 +132,9 @@ class FeetechBus(Bus):
         with contextlib.suppress(Exception):
             # USB adapters batch bytes for 16 ms otherwise; a pty refuses (ENOTTY)
             self._serial.set_low_latency_mode(True)
+        # open is once per (re)start and not time-critical: a slow first answer
+        # (adapter warm-up, a busy host) must not read as a missing servo
+        self._gap_s = max(self.config.timeout_ms / 1000.0, HANDSHAKE_TIMEOUT_S)
         try:
             self._handshake_all()
         except BaseException:
@@ -135,6 +142,8 @@ class FeetechBus(Bus):
             # keep the exclusive lock and fail every restart
             self.close()
             raise
+        finally:
+            self._gap_s = self.config.timeout_ms / 1000.0
 
     def _handshake_all(self) -> None:
         for act in self.actuators:
@@ -330,7 +339,7 @@ class FeetechBus(Bus):
         self._send(packet)
         ser = self._port()
         byte_s = 10.0 / self.config.baudrate
-        gap = self.config.timeout_ms / 1000.0
+        gap = self._gap_s
         start = time.monotonic()
         deadline = start + gap + byte_s * (len(packet) + 6 + length)
         last = start + (gap + byte_s * (6 + length)) * len(expect) + byte_s * len(packet)
