@@ -363,6 +363,7 @@ async def feed_watchdog(
     period = interval if interval is not None else notifier.watchdog_interval
     if period is None or period <= 0:
         return
+    was_ok = True
     while True:
         try:
             ok = healthy()
@@ -371,8 +372,13 @@ async def feed_watchdog(
             ok = False
         if ok:
             notifier.watchdog()
-        else:
-            log.debug("unhealthy: WATCHDOG=1 withheld")
+            if not was_ok:
+                log.warning("healthy again: feeding the systemd watchdog")
+        elif was_ok:
+            # The journal line that explains the watchdog restart that follows.
+            log.warning("unhealthy: withholding WATCHDOG=1 (systemd restarts bbd after "
+                        "%.1f s without it)", 2 * period)
+        was_ok = ok
         await asyncio.sleep(period)
 
 

@@ -164,7 +164,8 @@ def test_full_receiver_queue_does_not_block_the_caller(tmp_path: Path) -> None:
         stuck.close()
 
 
-def test_feed_watchdog_pings_only_while_healthy(listener: NotifyListener) -> None:
+def test_feed_watchdog_pings_only_while_healthy(listener: NotifyListener,
+                                               caplog: pytest.LogCaptureFixture) -> None:
     n = Notifier.from_env(listener.env(watchdog_usec=2_000))
     health = {1: True, 2: False, 3: True, 5: True}  # call 4 raises
     calls = 0
@@ -187,9 +188,14 @@ def test_feed_watchdog_pings_only_while_healthy(listener: NotifyListener) -> Non
         with pytest.raises(asyncio.CancelledError):
             await task
 
-    asyncio.run(main())
+    with caplog.at_level(logging.WARNING, logger="bbd.systemd"):
+        asyncio.run(main())
     # calls 1, 3 and 5 were healthy: exactly three pings.
     assert n.sent == 3
+    # Each change of health is in the journal (the raise is logged with its traceback).
+    changes = [r.getMessage().split(":")[0] for r in caplog.records
+               if r.getMessage().startswith(("unhealthy", "healthy again"))]
+    assert changes == ["unhealthy", "healthy again", "unhealthy", "healthy again"]
     third = None
     for _ in range(3):
         third = listener.wait_for("WATCHDOG=1", timeout=5, after=third)
