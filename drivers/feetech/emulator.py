@@ -8,6 +8,9 @@ Position at Goal Velocity (0 = the model's top speed), ramped by Acceleration
 stays where it is unless a test moves it "by hand" (`move_by_hand`). Like the
 real servo, enabling torque drives toward whatever Goal Position holds, so a
 driver that forgets to set goals := present before torque on makes it jump.
+An injected error bit that is set in Unloading Condition (register 19;
+default overheat, overcurrent, overload) drops the servo's torque, as the
+firmware's protection does; a voltage error does not.
 
 Example::
 
@@ -139,6 +142,8 @@ def _defaults(servo: EmulatedServo, position: int) -> None:
     s(Reg.MAX_VOLTAGE, 140)
     s(Reg.MIN_VOLTAGE, 40)
     s(Reg.MAX_TORQUE, 1000)
+    # errors that make the servo drop its own torque: overheat, overcurrent, overload
+    s(Reg.UNLOADING_CONDITION, 0x2C)
     s(Reg.P_GAIN, 32)
     s(Reg.D_GAIN, 32)
     s(Reg.OPERATING_MODE, 0)
@@ -226,6 +231,9 @@ class FeetechChain(ChainEmulator):
     def advance(self, dt: float) -> None:
         with self.lock:
             for servo in self.servos.values():
+                error = int(self.faults.error_bits.get(servo.id, 0))
+                if error & servo.get(Reg.UNLOADING_CONDITION):
+                    servo.set(Reg.TORQUE_ENABLE, 0)  # the firmware's own protection
                 servo.advance(dt)
 
     def answer(self, packet: Any) -> list[Reply]:

@@ -108,6 +108,20 @@ def test_a_failed_open_releases_the_port_so_a_restart_can_succeed(
     asyncio.run(main())
 
 
+def test_a_slow_first_answer_is_not_a_missing_servo(chain: FeetechChain,
+                                                    make_harness: Any) -> None:
+    chain.faults.delay_s = 0.015  # three times the tick's status timeout
+
+    async def main() -> None:
+        h = make_harness(timeout_ms=5.0)
+        await started(h)
+        chain.faults.delay_s = 0.0
+        await h.until(lambda: h.states)
+        await h.stop()
+
+    asyncio.run(main())
+
+
 def test_a_second_bus_on_the_same_port_is_refused(make_harness: Any) -> None:
     async def main() -> None:
         first, second = make_harness(), make_harness()

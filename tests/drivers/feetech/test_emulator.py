@@ -126,3 +126,12 @@ def test_corrupt_requests_are_ignored_and_counted() -> None:
     bad[-1] ^= 0x55
     assert ask(chain, bytes(bad)) == []
     assert chain.corrupt_requests == 1
+
+
+def test_overload_makes_the_servo_drop_its_torque_but_voltage_does_not() -> None:
+    chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+    ask(chain, codec.sync_write(40, 1, {1: b"\x01", 2: b"\x01"}))
+    chain.faults.error_bits[1] = StatusError.OVERLOAD
+    chain.faults.error_bits[2] = StatusError.VOLTAGE
+    chain.advance(0.01)
+    assert [chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2)] == [0, 1]
