@@ -329,3 +329,28 @@ print("survived")
 def _entries(path: Path) -> list[str]:
     return [line.strip() for line in path.read_text().splitlines()
             if line.strip() and not line.lstrip().startswith("#")]
+
+
+def test_install_without_a_checkout_says_what_to_pass(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "bbd.install", "--dry-run", "--source", str(tmp_path)],
+        capture_output=True, text=True, cwd=tmp_path, check=False,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    assert r.returncode == 2
+    assert "systemd/bbd.service" in r.stderr and "--source" in r.stderr
+
+
+def test_install_stops_at_the_first_failing_required_step(tmp_path: Path) -> None:
+    from bbd.install import InstallError, Run
+
+    ran: list[str] = []
+
+    def runner(argv: Sequence[str]) -> int:
+        ran.append(argv[0])
+        return 1 if argv[0] == "systemd-sysusers" else 0
+
+    steps = [Run(("systemd-sysusers", "x"), "users"), Run(("systemctl", "daemon-reload"), "r")]
+    with pytest.raises(InstallError, match=r"systemd-sysusers x.*exit status 1"):
+        apply(steps, runner=runner, out=lambda _l: None)
+    assert ran == ["systemd-sysusers"]  # nothing after the failure
