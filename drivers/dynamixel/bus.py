@@ -205,6 +205,8 @@ class DynamixelBus(Bus):
         self._profile: dict[int, int] = {}
         self._hw_poll_next = 0.0
         self._hw_poll_index = 0
+        self._last_sync_read = time.monotonic()
+        self._watchdog_s = 0.0  # the servos' Bus Watchdog window while armed
         for a in self.actuators:
             if a.config.model:
                 try:
@@ -371,9 +373,18 @@ class DynamixelBus(Bus):
     def read(self) -> dict[str, Sample]:
         sr = self._sync_read
         assert sr is not None
+        # measured from the last good read: a failed one may not have reached
+        # every servo, so it does not count as talking to them
+        started = time.monotonic()
+        quiet_s = started - self._last_sync_read
         result = self._io("sync read", sr.txRxPacket)
         if result != COMM_SUCCESS:
             raise self._comm_fault("sync read", result, sr.failed_id)
+        self._last_sync_read = started
+        if self.torque_on and 0 < self._watchdog_s <= quiet_s:
+            # we were quiet long enough for the servos' own watchdog to trip;
+            # a tripped servo ignores every goal, so find out now
+            self._check_watchdog_tripped(quiet_s)
         out: dict[str, Sample] = {}
         for a in self.actuators:
             data = sr.data_dict[a.id]
@@ -503,8 +514,20 @@ class DynamixelBus(Bus):
             return 0
         return max(1, min(BUS_WATCHDOG_MAX, math.ceil(ms / BUS_WATCHDOG_UNIT_MS)))
 
+    def _check_watchdog_tripped(self, quiet_s: float) -> None:
+        for a in self.actuators:
+            if self.firmware.get(a.id, 0) < BUS_WATCHDOG_MIN_FIRMWARE:
+                continue
+            if self._read(a.id, Reg.BUS_WATCHDOG, check=False) == -1:
+                raise BusFault(self.name, f"id {a.id}: the servo's bus watchdog tripped after "
+                               f"{quiet_s * 1e3:.0f} ms without a packet; it holds its "
+                               f"position and ignores goals", device=a.id,
+                               fault="bus_watchdog")
+
     def _arm_watchdog(self) -> None:
         units = self.watchdog_units()
+        self._watchdog_s = units * BUS_WATCHDOG_UNIT_MS / 1000.0
+        self._last_sync_read = time.monotonic()
         if units == 0:
             return
         if units * BUS_WATCHDOG_UNIT_MS <= 2 * self.period * 1000:

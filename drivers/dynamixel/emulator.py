@@ -61,6 +61,9 @@ from drivers.emulation import ChainEmulator, Reply
 #: What the emulator reports as firmware (Bus Watchdog needs 38 or later).
 DEFAULT_FIRMWARE = 45
 
+#: longest stretch (s) one `advance` call adds to a servo's silence timer
+MAX_SILENCE_STEP = 0.02
+
 # field spans for the access checks: (start, end, Field)
 _SPANS = sorted(((r.address, r.end, r) for r in Reg), key=lambda s: s[0])
 
@@ -232,7 +235,10 @@ class DynamixelChain(ChainEmulator):
             for s in self.servos.values():
                 wd = s.get(Reg.BUS_WATCHDOG)
                 if s.torque and wd > 0:
-                    s.since_instruction += dt
+                    # Time this thread was not scheduled counts at most one
+                    # slice: bytes sent meanwhile are still in the pty, unread,
+                    # and a real servo would have seen them on time.
+                    s.since_instruction += min(dt, MAX_SILENCE_STEP)
                     if s.since_instruction > wd * 0.020:
                         s.set(Reg.GOAL_POSITION, round(s.position))
                         s.set(Reg.BUS_WATCHDOG, -1)

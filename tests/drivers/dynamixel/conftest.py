@@ -32,6 +32,7 @@ sys.setswitchinterval(0.0005)
 CHAIN = {1: "xm430-w350", 2: "xm430-w350", 3: "xl430-w250"}
 LIMIT = 2.0  # rad, both ways
 MAX_VELOCITY = 3.0  # rad/s
+TIMEOUT_MS = 50.0  # status timeout in tests; see make_bus
 
 
 def actuator(servo_id: int, model: str = "", zero: int | None = None, reverse: bool = False,
@@ -115,9 +116,12 @@ def make_bus(link: PtyLink, chain: DynamixelChain) -> Iterator[Callable[..., Har
     made: list[Harness] = []
 
     def make(actuators: list[Actuator] | None = None, **overrides: Any) -> Harness:
+        # The emulator is a thread that must be scheduled to answer: on a
+        # shared, loaded 2-core machine 5 ms is not always enough, so tests
+        # wait longer for a status than a real bus would (TIMEOUT_MS).
         cfg = msgspec.structs.replace(
-            BusConfig(driver="dynamixel", port=link.path, rate_hz=100.0, down_after=0.5),
-            **overrides)
+            BusConfig(driver="dynamixel", port=link.path, rate_hz=100.0, down_after=0.5,
+                      timeout_ms=TIMEOUT_MS), **overrides)
         h = Harness(DynamixelBus("arm", cfg, actuators or default_actuators()), link, chain)
         made.append(h)
         return h
