@@ -149,7 +149,7 @@ async def real_time(robot: Any, seconds: float) -> dict[str, Any]:
     stats = bus.stats.summary()
     await asyncio.to_thread(bus.stop)
     return {"wall": total_wall, "sim": total_sim, "errors": errors, "stats": stats,
-            "period": bus.period}
+            "period": bus.period, "catchup": bus.stats_catchup}
 
 
 async def main() -> None:
@@ -187,7 +187,7 @@ async def main() -> None:
               f"{max(abs(e) for e in errs) * 1e3:.2f} ms (one tick is {rt['period'] * 1e3:g} ms)")
         print(f"  tick lateness p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, max "
               f"{lat['max']:.0f} us; missed ticks {rt['stats']['missed_ticks']} of "
-              f"{rt['stats']['ticks']}")
+              f"{rt['stats']['ticks']} (physics caught up on {rt['catchup']})")
     print("\nmethod: wall time from time.perf_counter/monotonic around the runs; simulated time "
           "from MjData.time; the real-time error is (sim - sim0) - (wall - wall0) sampled on "
           "the event loop, so it includes up to one tick of sampling phase.")

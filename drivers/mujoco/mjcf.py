@@ -235,7 +235,9 @@ def generate_mjcf(
     vis = ET.SubElement(default, "default", {"class": "visual"})
     ET.SubElement(vis, "geom", contype="0", conaffinity="0", group="1", rgba=BONE_RGBA)
     col = ET.SubElement(default, "default", {"class": "collision"})
-    ET.SubElement(col, "geom", contype="1", conaffinity="1", group="3",
+    # Robot shapes collide with the world (the floor), not with each other:
+    # simple shapes of neighbouring links overlap, and would jam the joints.
+    ET.SubElement(col, "geom", contype="2", conaffinity="1", group="3",
                   rgba="0.5 0.5 0.6 0.4")
     assets = ET.SubElement(root, "asset")
     ET.SubElement(assets, "texture", name="grid", type="2d", builtin="checker",
@@ -246,7 +248,7 @@ def generate_mjcf(
     ET.SubElement(world, "light", name="top", pos="0 0 1.5", dir="0 0 -1",
                   directional="false")
     ET.SubElement(world, "geom", name="floor", type="plane", size="1 1 0.05",
-                  material="grid", contype="1", conaffinity="1")
+                  material="grid", contype="1", conaffinity="2")
 
     missing_inertial: list[str] = []
     parent_joint = {j.child: j for j in topology.joints.values()}

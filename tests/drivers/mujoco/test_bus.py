@@ -408,3 +408,17 @@ def test_a_collision_shape_is_stopped_by_the_floor() -> None:
             assert abs(snap["j"].effort) > 1.0  # pushing against it
 
     asyncio.run(main())
+
+
+def test_a_limp_so101_comes_to_rest_on_the_table(so101: Any) -> None:
+    async def main() -> None:
+        async with running(make_bus(so101)) as sim:
+            snap = await sim.run(5 * RATE)
+            assert sim.bus.sim is not None
+            d = sim.bus._data  # white box: where the arm's shapes are
+            floor_contacts = int(d.ncon)
+            assert floor_contacts >= 1
+            assert all(abs(s.velocity) < 0.05 for s in snap.values())  # (nearly) at rest
+            assert 0.2 < snap["shoulder_lift"].position < 1.5  # sagged, not through the floor
+
+    asyncio.run(main())

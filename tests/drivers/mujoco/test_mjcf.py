@@ -154,7 +154,7 @@ def test_generated_shapes_joint_kinds_and_actuator_gains() -> None:
     assert m.geom_contype[box] == 0  # visual only
     cyl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "lower_collision")
     assert tuple(m.geom_size[cyl][:2]) == pytest.approx((0.01, 0.05))
-    assert m.geom_contype[cyl] == 1
+    assert m.geom_contype[cyl] == 2  # collides with the world, not with other links
     j2 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "j2")
     assert m.jnt_type[j2] == mujoco.mjtJoint.mjJNT_SLIDE
     # the actuator's own kp wins over [simulation] kp
