@@ -82,8 +82,9 @@ def _address(value: str) -> str | bytes | None:
 def _line_value(value: object) -> str:
     # One datagram is newline-separated KEY=VALUE lines: a newline inside a
     # value (an exception text in STATUS) would forge a second key.
+    # A NUL would end the message for systemd's parser.
     text = "1" if value is True else "0" if value is False else str(value)
-    return " ".join(text.splitlines())
+    return " ".join(text.replace("\0", " ").splitlines())
 
 
 class Notifier:
@@ -190,7 +191,7 @@ class Notifier:
         """
         if self.address is None:
             return False
-        data = text.encode()
+        data = text.encode("utf-8", "replace")  # a lone surrogate must not raise
         with self._lock:
             try:
                 if self._sock is None:

@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bbd.systemd import Notifier, extend_timeout_while, feed_watchdog
 from bbd.testing.notify import NotifyListener
@@ -276,3 +278,32 @@ def test_extend_timeout_while_is_a_no_op_off_systemd() -> None:
             return "ran"
 
     assert asyncio.run(main()) == "ran"
+
+
+@settings(max_examples=200, deadline=None)
+@given(text=st.text(alphabet=st.characters(), max_size=80))
+def test_any_status_text_is_exactly_one_status_line(text: str) -> None:
+    sent: list[str] = []
+
+    class Capture(Notifier):
+        def send(self, text: str) -> bool:
+            sent.append(text)
+            return super().send(text)
+
+    n = Capture("/nonexistent/notify.sock")  # every send fails: it must not raise
+    assert n.status(text) is False
+    assert n.notify(status=text, ready=True) is False
+    assert n.failures == 2
+    status, both = sent
+    # systemd splits on "\n" and stops at NUL: one key per intended line.
+    assert "\0" not in status and status.split("\n") == [status]
+    assert status.startswith("STATUS=")
+    assert [line.split("=")[0] for line in both.split("\n")] == ["STATUS", "READY"]
+
+
+def test_status_lines_as_systemd_splits_them(listener: NotifyListener) -> None:
+    n = Notifier.from_env(listener.env())
+    n.status("a\r\nREADY=1\x00x\u2028y")
+    msg = listener.wait_for("STATUS=", 5)
+    assert msg.raw.split("\n") == ["STATUS=a READY=1 x y"]
+    n.close()
