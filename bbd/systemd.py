@@ -475,9 +475,9 @@ def _describe(
     sock = socket.socket(fileno=fd)
     try:
         if sock.family != socket.AF_UNIX:
-            return f"a {socket.AddressFamily(sock.family).name} socket"
+            return f"a {_enum_name(socket.AddressFamily, sock.family)} socket"
         if type is not None and sock.type != type:
-            return f"an AF_UNIX {socket.SocketKind(sock.type).name} socket"
+            return f"an AF_UNIX {_enum_name(socket.SocketKind, sock.type)} socket"
         if listening is not None:
             accepting = bool(sock.getsockopt(socket.SOL_SOCKET, socket.SO_ACCEPTCONN))
             if accepting != listening:
@@ -489,6 +489,13 @@ def _describe(
     finally:
         sock.detach()  # the fd is the caller's: never close it here
     return None
+
+
+def _enum_name(kind: type[socket.AddressFamily] | type[socket.SocketKind], value: int) -> str:
+    try:
+        return kind(value).name
+    except ValueError:  # a family or type this Python has no name for
+        return f"{kind.__name__} {int(value)}"
 
 
 def listen_fds_with_names(

@@ -114,7 +114,7 @@ def test_listen_pid_of_another_process_is_ignored_and_unset(
     assert json.loads(out) | {"pid": 0} == {"socks": [], "env_left": [], "pid": 0}
 
 
-@pytest.mark.parametrize("kind", ["dgram", "not_listening", "pipe"])
+@pytest.mark.parametrize("kind", ["dgram", "not_listening", "pipe", "inet"])
 def test_wrong_kind_of_fd_is_refused(
     kind: str, tmp_path: Path, child_env: dict[str, str]
 ) -> None:
@@ -128,6 +128,10 @@ def test_wrong_kind_of_fd_is_refused(
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         keep.append(s)
         fd, expected = s.fileno(), "not listening"
+    elif kind == "inet":
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)  # never bound: no traffic
+        keep.append(s)
+        fd, expected = s.fileno(), "AF_INET"
     else:
         r, w = os.pipe()
         keep.extend([r, w])
