@@ -243,6 +243,8 @@ class Bus(abc.ABC):
         self._stop.clear()
         self._ready = ThreadFuture()
         self.fault = None
+        self.torque_on = False  # a (re)started bus is disarmed until armed
+        self.state = BusState.STARTING
         self._thread = threading.Thread(target=self._run, name=f"bus-{self.name}", daemon=True)
         self._thread.start()
 
@@ -351,38 +353,58 @@ class Bus(abc.ABC):
         if state is self.state:
             return
         self.state = state
-        if self._on_status is not None and self._loop is not None:
-            self._loop.call_soon_threadsafe(self._on_status, state, reason)
+        self._to_loop(self._on_status, state, reason)
+
+    def _to_loop(self, fn: Callable[..., None] | None, *args: Any) -> None:
+        """Hand a callback to the loop; dropped when the loop has closed."""
+        if fn is not None and self._loop is not None and not self._loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # closed between the check and the call
+                self._loop.call_soon_threadsafe(fn, *args)
 
     def _run(self) -> None:
         try:
-            self.open()
-        except BaseException as e:
-            fault = e if isinstance(e, BusFault) else BusFault(self.name, f"open failed: {e!r}")
-            self._ready.set_exception(fault)
-            self._set_state(BusState.DOWN, fault.message)
-            self._die(fault)
-            return
-        self._ready.set_result(None)
-        self._set_state(BusState.UP)
-        try:
-            self._loop_forever()
-        except BaseException as e:
-            fault = e if isinstance(e, BusFault) else BusFault(
-                self.name, f"bus loop crashed: {e!r}", fault="exception")
-            self._set_state(BusState.DOWN, fault.message)
-            self._die(fault)
-            return
+            try:
+                self.open()
+            except BaseException as e:
+                fault = e if isinstance(e, BusFault) else BusFault(
+                    self.name, f"open failed: {e!r}", fault="open")
+                self._ready.set_exception(fault)
+                self._set_state(BusState.DOWN, fault.message)
+                self._die(fault)
+                return
+            self._ready.set_result(None)
+            self._set_state(BusState.UP)
+            try:
+                self._loop_forever()
+            except BaseException as e:
+                fault = e if isinstance(e, BusFault) else BusFault(
+                    self.name, f"bus loop crashed: {e!r}", fault="exception")
+                self._set_state(BusState.DOWN, fault.message)
+                self._die(fault)
         finally:
+            # close after a failed open too: a leaked fd would keep the port's
+            # exclusive lock and fail every restart
             try:
                 self.close()
             except Exception:
                 log.exception("bus %s: close failed", self.name)
+            self._fail_pending()
+
+    def _fail_pending(self) -> None:
+        """Operations queued when the thread ends would otherwise wait out
+        their timeout: answer them now."""
+        while True:
+            try:
+                _, fut = self._ops.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(self.fault or BusFault(
+                    self.name, "bus thread stopped", fault="down"))
 
     def _die(self, fault: BusFault) -> None:
         self.fault = fault
-        if self._on_fault is not None and self._loop is not None and not self._loop.is_closed():
-            self._loop.call_soon_threadsafe(self._on_fault, fault)
+        self._to_loop(self._on_fault, fault)
 
     def _retry(self, fn: Callable[[], T]) -> T:
         for attempt in range(self.config.retries + 1):
@@ -460,8 +482,7 @@ class Bus(abc.ABC):
             if self._handoff_pending or self._loop is None:
                 return
             self._handoff_pending = True
-        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
-            self._loop.call_soon_threadsafe(self._deliver)
+        self._to_loop(self._deliver)
 
     def _deliver(self) -> None:
         with self._lock:

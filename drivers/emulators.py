@@ -33,15 +33,8 @@ def start_emulator(
         chain: ChainEmulator
         if cfg.driver == "feetech":
             from drivers.feetech.emulator import FeetechChain
-            from drivers.feetech.table import model as feetech_model
 
-            servos: dict[int, str] = {}
-            positions: dict[int, int] = {}
-            for a in actuators:
-                spec = feetech_model(a.config.model or "sts3215")
-                servos[a.id] = a.config.model or "sts3215"
-                positions[a.id] = a.config.zero if a.config.zero is not None else spec.centre
-            chain = FeetechChain(servos, positions=positions)
+            chain = FeetechChain.for_actuators(actuators)
         else:
             from drivers.dynamixel.emulator import DynamixelChain
 
