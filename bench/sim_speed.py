@@ -149,7 +149,7 @@ async def real_time(robot: Any, seconds: float) -> dict[str, Any]:
     stats = bus.stats.summary()
     await asyncio.to_thread(bus.stop)
     return {"wall": total_wall, "sim": total_sim, "errors": errors, "stats": stats,
-            "period": bus.period, "catchup": bus.stats_catchup}
+            "period": bus.period, "catchup": bus.stats.catchup_ticks}
 
 
 async def main() -> None:

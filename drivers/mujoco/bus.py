@@ -57,7 +57,15 @@ import numpy as np
 from bbd.config import BusConfig, SimulationConfig
 from bbd.errors import BbdError, BusFault, ConfigError, ErrorKind
 from bbd.robot import Topology
-from drivers.base import Actuator, Bus, FaultSink, Sample, StateSink, StatusSink
+from drivers.base import (
+    Actuator,
+    Bus,
+    BusStats,
+    FaultSink,
+    Sample,
+    StateSink,
+    StatusSink,
+)
 from drivers.mujoco.mjcf import SimModel, load_model
 
 log = logging.getLogger("bbd.sim")
@@ -67,6 +75,11 @@ T = TypeVar("T")
 #: time the motion profile takes to reach its cruise velocity (s): the
 #: acceleration is velocity / ACCEL_TIME, like a servo's profile acceleration
 ACCEL_TIME = 0.05
+#: share of an actuator's force limit the profile may spend on acceleration
+#: (at the joint's inertia in qpos0): the rest is for gravity, friction and the
+#: servo's own tracking. A profile that brakes harder than the motor can is not
+#: followed, and the joint overshoots its goal, past a joint limit too.
+ACCEL_FORCE_SHARE = 0.5
 #: most ticks of physics a late real-time tick catches up on (then time is lost)
 MAX_CATCHUP = 25
 
@@ -82,6 +95,29 @@ class Fault(StrEnum):
     TRANSIENT = "transient"
     #: the joint is locked where it is (an obstacle), until `clear_fault`
     BLOCK_JOINT = "block_joint"
+
+
+@dataclass
+class SimStats(BusStats):
+    """Bus loop timings plus the simulation's own figures (in ``stats``)."""
+
+    bus: MujocoBus | None = None
+    #: physics ticks run to catch up after late ticks (real time and speed F)
+    catchup_ticks: int = 0
+
+    def summary(self) -> dict[str, Any]:
+        out = super().summary()
+        if self.bus is not None:
+            speed = self.bus.speed
+            out["simulation"] = {
+                "sim_time": self.bus.sim_time,
+                "mode": "lockstep" if self.bus.lockstep else "fast" if math.isinf(speed)
+                else "real time" if speed == 1.0 else f"{speed:g}x",
+                "speed": None if math.isinf(speed) else speed,
+                "catchup_ticks": self.catchup_ticks,
+                "model": self.bus.sim.source if self.bus.sim is not None else None,
+            }
+        return out
 
 
 @dataclass
@@ -150,6 +186,10 @@ class MujocoBus(Bus):
         self._spvel = np.zeros(n)  # setpoint velocity of the profile
         self._moving = False  # some setpoint is not on its goal yet
         self._accel = np.full(n, np.inf)
+        self._amax = np.full(n, np.inf)  # acceleration the actuator can deliver
+        self._kp = np.zeros(n)  # position gain, damping gain, force limit (N·m or N)
+        self._kv = np.zeros(n)
+        self._fmax = np.full(n, np.inf)
         self._gains: tuple[Any, Any] | None = None  # saved gainprm/biasprm rows
         self._gains_on = False
         self._row = {a.joint: i for i, a in enumerate(self.actuators)}
@@ -160,8 +200,7 @@ class MujocoBus(Bus):
         self._locks: dict[int, float] = {}  # row -> locked qpos (bus thread only)
         self._locks_version = 0
         self._sim_time = 0.0
-        #: physics ticks run to catch up after late ticks (real time and speed F)
-        self.stats_catchup = 0
+        self.stats: SimStats = SimStats(bus=self)
         self._clock: tuple[float, float] | None = None  # (virtual t0, wall t0)
         # lockstep bookkeeping, under _cond
         self._cond = threading.Condition()
@@ -247,7 +286,7 @@ class MujocoBus(Bus):
             if v is None:
                 v = limit
             self._vmax[i] = abs(v) if v is not None and v > 0 else math.inf
-            self._accel[i] = self._vmax[i] / ACCEL_TIME
+            self._accel[i] = min(self._vmax[i] / ACCEL_TIME, self._amax[i])
         self._moving = True
 
     def torque(self, on: bool) -> None:
@@ -296,7 +335,7 @@ class MujocoBus(Bus):
             # clock for good. Past MAX_CATCHUP ticks the lost time stays lost.
             for _ in range(min(behind, MAX_CATCHUP)):
                 self._physics_tick()
-            self.stats_catchup += min(behind, MAX_CATCHUP)
+            self.stats.catchup_ticks += min(behind, MAX_CATCHUP)
         return virtual_now
 
     # ---- lockstep ------------------------------------------------------------------------
@@ -477,6 +516,14 @@ class MujocoBus(Bus):
             idx = self.sim.index[act.joint]
             self._qadr[i], self._dadr[i], self._aid[i] = idx.qpos, idx.dof, idx.actuator
         self._gains = (m.actuator_gainprm[self._aid].copy(), m.actuator_biasprm[self._aid].copy())
+        # a position actuator: force = kp*ctrl - kp*q - kv*qdot (biasprm = 0, -kp, -kv)
+        self._kp = self._gains[0][:, 0].copy()
+        self._kv = np.maximum(-self._gains[1][:, 2], 0.0)
+        limited = m.actuator_forcelimited[self._aid].astype(bool)
+        self._fmax = np.where(limited, np.abs(m.actuator_forcerange[self._aid, 1]), np.inf)
+        inertia = m.dof_M0[self._dadr]
+        with np.errstate(divide="ignore"):
+            self._amax = np.where(inertia > 0, ACCEL_FORCE_SHARE * self._fmax / inertia, np.inf)
         requested = float(m.opt.timestep)
         self._substeps = max(1, math.ceil(self.period / requested - 1e-9))
         self._dt = self.period / self._substeps
@@ -548,8 +595,22 @@ class MujocoBus(Bus):
         arrive = (np.abs(err) <= np.abs(move) + 1e-12) | np.isinf(self._vmax)
         self._setpoint += np.where(arrive, err, move)
         self._spvel[arrive] = 0.0
+        # Anti-windup: a setpoint further ahead than the lead that already
+        # saturates the actuator adds no force, only a run-up the servo cannot
+        # brake from (an overshoot at the goal). Keep it at that lead, moving
+        # with the joint, as a servo whose motor cannot keep up with its profile.
+        d = self._data
+        q, qd = d.qpos[self._qadr], d.qvel[self._dadr]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lead_max = np.where(self._kp > 0, (self._fmax + self._kv * np.abs(qd)) / self._kp,
+                                np.inf)
+        lead = self._setpoint - q
+        held = np.abs(lead) > lead_max
+        if held.any():
+            self._setpoint = np.where(held, q + np.sign(lead) * lead_max, self._setpoint)
+            self._spvel = np.where(held, qd, self._spvel)
         # every servo on its goal: nothing to profile until the next write
-        self._moving = not bool(arrive.all())
+        self._moving = not bool((arrive & ~held).all())
 
     def _physics_tick(self) -> None:
         assert self.sim is not None

@@ -314,7 +314,8 @@ def test_real_time_catches_up_after_a_late_tick(so101: Any) -> None:
             bus.clear_fault(Fault.STALL)
             await asyncio.sleep(0.15)
             s1, w1 = bus.sim_time, time.monotonic()
-            assert bus.stats_catchup >= 10
+            assert bus.stats.catchup_ticks >= 10
+            assert bus.stats.summary()["simulation"]["catchup_ticks"] == bus.stats.catchup_ticks
         ratio = (s1 - s0) / (w1 - w0)
         assert 0.85 <= ratio <= 1.05, ratio  # without catching up: about 0.5
 
