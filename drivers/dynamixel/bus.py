@@ -362,6 +362,21 @@ class DynamixelBus(Bus):
                 self._write1(a.id, Reg.OPERATING_MODE, OperatingMode.POSITION)
             self._record_hardware(a.id, self._read(a.id, Reg.HARDWARE_ERROR_STATUS,
                                                    check=False))
+            self._check_configuration(a)
+
+    def _check_configuration(self, a: Actuator) -> None:
+        """Warn about servo settings that silently change what a goal means."""
+        if self._read(a.id, Reg.DRIVE_MODE, check=False) & 0x01:
+            log.warning("bus %s: id %d has Drive Mode 'reverse' set in the servo; bbd's "
+                        "`reverse` comes on top of it", self.name, a.id)
+        m = self.maps[a.id]
+        lo = self._read(a.id, Reg.MIN_POSITION_LIMIT, check=False)
+        hi = self._read(a.id, Reg.MAX_POSITION_LIMIT, check=False)
+        want = sorted((m.to_ticks(a.lower), m.to_ticks(a.upper)))
+        if want[0] < lo or want[1] > hi:
+            log.warning("bus %s: id %d (%s): joint limits need ticks %d..%d but the servo's "
+                        "position limits are %d..%d; it will stop short", self.name, a.id,
+                        a.name, want[0], want[1], lo, hi)
 
     def close(self) -> None:
         self._close_estop()

@@ -541,3 +541,85 @@ def test_sync_write_is_one_packet_per_tick(make_bus: Make, run: Run) -> None:
         await h.stop()
 
     run(main())
+
+
+# ---- a robot file, unchanged ----------------------------------------------------------
+
+def test_wx200_robot_file_runs_against_the_emulator(run: Run, tmp_path: Any) -> None:
+    from pathlib import Path
+
+    import msgspec
+
+    from bbd.config import load_robot
+    from bbd.hardware import resolve_actuators
+    from drivers.emulators import start_emulator
+
+    robot_file = Path(__file__).parents[3] / "etc" / "robots" / "wx200.toml"
+    robot = load_robot(robot_file)
+    cfg = robot.buses["arm"]
+    acts = resolve_actuators(robot, "arm")
+    port, kwargs, handle = start_emulator("arm", cfg, acts, tmp_path)
+    try:
+        cfg = msgspec.structs.replace(cfg, port=port, timeout_ms=50.0)
+        bus = bus_class(cfg.driver)("arm", cfg, acts, **kwargs)
+        assert isinstance(bus, DynamixelBus)
+        states: list[Any] = []
+        faults: list[BusFault] = []
+
+        async def main() -> None:
+            bus.start(asyncio.get_running_loop(), lambda s, ts, e: states.append(s),
+                      faults.append)
+            await bus.ready
+            assert {s["id"] for s in await bus.call(lambda: bus.scan(range(8)))} == \
+                {a.id for a in acts}
+            await bus.arm()
+            target = {a.joint: a.clamp(0.3) for a in acts}
+            bus.set_goals(target)
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                if states and all(abs(states[-1][j].position - g) < 0.01
+                                  for j, g in target.items()):
+                    break
+                await asyncio.sleep(0.01)
+            else:
+                raise AssertionError(f"not at the targets: {states[-1] if states else None}")
+            assert await bus.disarm() is True
+            assert faults == []
+            await asyncio.to_thread(bus.stop)
+
+        run(main())
+    finally:
+        handle.stop()
+
+
+def test_servo_settings_that_change_goals_are_warned_about(
+        make_bus: Make, run: Run, chain: DynamixelChain, caplog: pytest.LogCaptureFixture) -> None:
+    chain.set_register(1, Reg.DRIVE_MODE, 1)
+    chain.set_register(2, Reg.MAX_POSITION_LIMIT, 3000)  # the joint wants up to 2.0 rad
+
+    async def main() -> None:
+        h = make_bus()
+        with caplog.at_level("WARNING", logger="bbd.bus.dynamixel"):
+            await h.start()
+        text = caplog.text
+        assert "id 1 has Drive Mode 'reverse'" in text
+        assert "id 2 (j2)" in text and "3000" in text
+        assert "id 3" not in text
+        await h.stop()
+
+    run(main())
+
+
+def test_open_puts_a_servo_in_velocity_mode_back_into_position_mode(
+        make_bus: Make, run: Run, chain: DynamixelChain) -> None:
+    chain.set_register(2, Reg.OPERATING_MODE, 1)  # velocity: goals would spin it
+    chain.set_register(3, Reg.OPERATING_MODE, 4)  # extended position: fine as it is
+
+    async def main() -> None:
+        h = make_bus()
+        await h.start()
+        assert chain.register(2, Reg.OPERATING_MODE) == 3
+        assert chain.register(3, Reg.OPERATING_MODE) == 4
+        await h.stop()
+
+    run(main())
