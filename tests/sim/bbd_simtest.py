@@ -1,0 +1,248 @@
+"""Helpers of the simulation tests: the real `bbd --sim` process on a short
+Unix socket, driven through bbctl's client library.
+
+Readiness is the daemon's own ``READY=1`` on a real sd_notify listener, never
+a sleep. In lockstep mode physics advances only on ``sim.step``, so a test
+decides exactly how much simulated time passes between its requests; in fast
+mode (``--sim-speed F``) physics runs by itself at F times real time.
+
+Example::
+
+    with start_sim(SO101) as d, d.client() as c:
+        c.execute_wait("arm")
+        exec_id = c.execute("move_to", {"positions": {"shoulder_pan": 0.5}})
+        outcome = drive(c, exec_id)          # steps until the command ends
+        positions(c)["shoulder_pan"]          # ~0.5
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from bbctl.sync import SyncClient, SyncSubscription
+from bbd.rpc.schema import Event, Outcome
+from bbd.testing.notify import NotifyListener
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent.parent
+ROBOTS = HERE / "robots"
+#: the default example robot, exactly as a newcomer runs it
+SO101 = ROOT / "etc" / "robots" / "so101.toml"
+#: a pan joint plus a boom its servo cannot hold up (MoveTo timeout)
+WEAK_BOOM = ROBOTS / "weak_boom.toml"
+
+#: bus ticks per simulated second of the example robots ([simulation] rate_hz)
+TICKS_PER_S = 100
+
+
+@dataclass
+class SimDaemon:
+    """A running `python -m bbd --sim ...` child process."""
+
+    proc: subprocess.Popen[bytes]
+    dir: Path
+    socket: str
+    notify: NotifyListener
+    log_path: Path
+
+    def logs(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return "(no log)"
+
+    def client(self, **kw: Any) -> SyncClient:
+        return SyncClient(self.socket, **kw)
+
+    def stop(self, timeout: float = 15.0) -> int:
+        """SIGTERM (the daemon disarms first) and wait for the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError(f"bbd did not stop on SIGTERM; log:\n{self.logs()}") from None
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.notify.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self) -> SimDaemon:
+        return self
+
+    def __exit__(self, t: type[BaseException] | None, e: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def daemon_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    for key in ("BBD_CONFIG", "BBD_SOCKET", "NOTIFY_SOCKET", "LISTEN_FDS", "LISTEN_PID"):
+        env.pop(key, None)
+    env.update(extra or {})
+    return env
+
+
+def spawn_sim(robot: Path = SO101, *, lockstep: bool = True, speed: float | None = None,
+              loop: str = "asyncio") -> SimDaemon:
+    """Start the daemon without waiting (see `wait_ready`); lockstep by
+    default, else ``--sim-speed speed``."""
+    d = Path(tempfile.mkdtemp(prefix="bbd-sim-", dir="/tmp"))
+    sock = str(d / "bbd.sock")
+    cmd = [sys.executable, "-m", "bbd", "--robot", str(robot), "--socket", sock,
+           "--loop", loop, "--log-level", "debug", "--sim"]
+    if lockstep:
+        cmd.append("--sim-lockstep")
+    if speed is not None:
+        cmd += ["--sim-speed", repr(speed)]
+    nl = NotifyListener(abstract=True)
+    log_path = d / "bbd.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                env=daemon_env(nl.env()), cwd=d)
+    return SimDaemon(proc, d, sock, nl, log_path)
+
+
+def wait_ready(daemon: SimDaemon, timeout: float = 20.0) -> SimDaemon:
+    """Block until READY=1; fails with the daemon's log if it exits first."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            daemon.notify.wait_for("READY=1", timeout=0.2)
+            return daemon
+        except TimeoutError:
+            if daemon.proc.poll() is not None:
+                daemon.close()
+                raise AssertionError(f"bbd exited with {daemon.proc.returncode} before "
+                                     f"READY; log:\n{daemon.logs()}") from None
+            if time.monotonic() > deadline:
+                daemon.close()
+                raise AssertionError(f"bbd not ready in {timeout} s; log:\n"
+                                     f"{daemon.logs()}") from None
+
+
+def start_sim(robot: Path = SO101, **kw: Any) -> SimDaemon:
+    """`spawn_sim` + `wait_ready`."""
+    return wait_ready(spawn_sim(robot, **kw))
+
+
+# ---- driving the simulation ------------------------------------------------------------------
+
+
+def step(c: SyncClient, ticks: int) -> float:
+    """Lockstep: advance `ticks` bus ticks; the simulated time afterwards."""
+    result = c.call("sim.step", {"ticks": ticks})
+    assert result["ticks"] == ticks, result
+    return float(result["time"])
+
+
+def positions(c: SyncClient) -> dict[str, float]:
+    """Joint name -> position (rad), as read back through the `joints` method."""
+    return {name: j.position for name, j in c.joints().items()}
+
+
+def drive(c: SyncClient, exec_id: str, *, max_ticks: int = 20 * TICKS_PER_S,
+          chunk: int = 5) -> Outcome:
+    """Lockstep: step the physics `chunk` ticks at a time until the execution
+    ends; its Outcome. Fails when it has not ended after `max_ticks`.
+
+    Between chunks it gives the command a moment of wall time to look at the
+    new readings (a MoveTo checks its joints every 10 ms); that only decides
+    how many ticks past the end we step, never what the physics does.
+    """
+    ticks = 0
+    while ticks < max_ticks:
+        step(c, chunk)
+        ticks += chunk
+        outcome = c.yield_(exec_id, timeout=0.015)
+        if outcome is not None:
+            return outcome
+    raise AssertionError(f"execution {exec_id} still running after {ticks} ticks; "
+                         f"state {c.state()}")
+
+
+def wait_event(sub: SyncSubscription, type_name: str, *, timeout: float = 10.0,
+               topic_prefix: tuple[str, ...] = ()) -> Event:
+    """The next event of `type_name` (below `topic_prefix`) on `sub`; fails
+    after `timeout` seconds without one."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        ev = sub.next(max(left, 0.0)) if left > 0 else None
+        if ev is None:
+            raise AssertionError(f"no {type_name} event in {timeout} s")
+        if ev.type == type_name and tuple(ev.topic[:len(topic_prefix)]) == topic_prefix:
+            return ev
+
+
+def events_until(sub: SyncSubscription, done: Any, *, timeout: float = 10.0) -> list[Event]:
+    """Events of `sub` until ``done(events)`` is true; fails after `timeout`."""
+    got: list[Event] = []
+    deadline = time.monotonic() + timeout
+    while not done(got):
+        left = deadline - time.monotonic()
+        ev = sub.next(left) if left > 0 else None
+        if ev is None:
+            raise AssertionError(f"gave up after {timeout} s; events so far: "
+                                 f"{[(e.topic, e.type, e.payload) for e in got]}")
+        got.append(ev)
+    return got
+
+
+class LineReader:
+    """The lines a child process prints, read as they come (non-blocking
+    pipe), kept in `lines`.
+
+    Example::
+
+        out = LineReader(proc)
+        out.wait(lambda lines: "ready" in lines, timeout=5)
+    """
+
+    def __init__(self, proc: subprocess.Popen[bytes]) -> None:
+        assert proc.stdout is not None
+        self.proc = proc
+        self.fd = proc.stdout.fileno()
+        os.set_blocking(self.fd, False)
+        self.lines: list[str] = []
+        self._buf = b""
+        self.eof = False
+
+    def wait(self, done: Callable[[list[str]], bool], timeout: float) -> list[str]:
+        """Read until ``done(lines)``; fails after `timeout` s or at EOF."""
+        import selectors
+
+        deadline = time.monotonic() + timeout
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.fd, selectors.EVENT_READ)
+            while not done(self.lines):
+                left = deadline - time.monotonic()
+                if self.eof or left <= 0:
+                    err = self.proc.stderr.read() if self.proc.stderr and self.eof else b""
+                    raise AssertionError(
+                        f"{'EOF' if self.eof else f'nothing matching in {timeout} s'}; "
+                        f"last lines: {self.lines[-12:]} {err.decode(errors='replace')}")
+                if sel.select(left):
+                    chunk = os.read(self.fd, 65536)
+                    self.eof = not chunk
+                    self._buf += chunk
+                    *complete, self._buf = self._buf.split(b"\n")
+                    self.lines += [x.decode(errors="replace") for x in complete]
+        return self.lines

@@ -1,0 +1,37 @@
+"""Fixtures of the simulation tests (helpers are in bbd_simtest.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bbd_simtest import SimDaemon, spawn_sim, wait_ready
+
+if importlib.util.find_spec("mujoco") is None:  # pragma: no cover - the CI image has it
+    pytest.skip("mujoco is not installed (pip install 'bbd[sim]')", allow_module_level=True)
+
+
+@pytest.fixture
+def sim() -> Iterator[Callable[..., SimDaemon]]:
+    """Start `bbd --sim` daemons inside a test: ``sim(robot, lockstep=True,
+    speed=None, wait=True)``. Every one is killed and its directory removed
+    after the test; its log tail is printed (pytest shows it when the test
+    failed)."""
+    started: list[SimDaemon] = []
+
+    def factory(*args: Any, wait: bool = True, **kw: Any) -> SimDaemon:
+        d = spawn_sim(*args, **kw)
+        started.append(d)
+        return wait_ready(d) if wait else d
+
+    yield factory
+    for d in started:
+        print(f"--- bbd log tail ({d.dir}) ---\n{d.logs()[-4000:]}")
+        d.close()

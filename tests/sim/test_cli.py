@@ -1,0 +1,66 @@
+"""`bbctl joints --watch`, the command a newcomer runs, piped: it keeps
+printing the joints while the simulation moves them."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable
+
+from bbd_simtest import SO101, LineReader, SimDaemon, daemon_env, positions, step
+
+Sim = Callable[..., SimDaemon]
+
+HEADER = ("joint", "position", "deg", "velocity", "effort")
+JOINTS = 6  # the SO-101's
+
+
+def tables(lines: list[str]) -> list[dict[str, float]]:
+    """Joint name -> position, for each whole table `bbctl joints` printed."""
+    out: list[dict[str, float]] = []
+    current: dict[str, float] | None = None
+    for line in lines:
+        cells = line.split()
+        if tuple(cells) == HEADER:
+            current = {}
+        elif current is not None and len(cells) == len(HEADER):
+            current[cells[0]] = float(cells[1])
+            if len(current) == JOINTS:
+                out.append(current)
+                current = None
+    return out
+
+
+def shows(position: float) -> Callable[[list[str]], bool]:
+    """True once the newest table prints `position` for shoulder_lift (the
+    table rounds to four digits)."""
+    def done(lines: list[str]) -> bool:
+        t = tables(lines)
+        return bool(t) and abs(t[-1]["shoulder_lift"] - position) <= 1e-4 + 1e-3 * abs(position)
+    return done
+
+
+def test_joints_watch_prints_live_updates(sim: Sim) -> None:
+    d = sim(SO101)  # lockstep: the joints move exactly when the test says
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bbctl.cli", "joints", "--watch", "--rate", "50"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        env=daemon_env({"BBD_SOCKET": d.socket}),
+    )
+    try:
+        out = LineReader(proc)
+        # the first table comes from `joints`, once the subscription is in place
+        out.wait(lambda lines: len(tables(lines)) >= 1, timeout=10)
+        with d.client() as c:
+            shown = []
+            for _ in range(4):
+                # the arm starts limp: each step lets the shoulder fall further
+                step(c, 5)
+                now = positions(c)["shoulder_lift"]
+                out.wait(shows(now), timeout=5)
+                shown.append(tables(out.lines)[-1]["shoulder_lift"])
+        assert shown == sorted(shown) and len(set(shown)) == 4, shown
+        assert proc.poll() is None  # still watching
+    finally:
+        proc.kill()
+        proc.wait()
