@@ -623,3 +623,26 @@ def test_open_puts_a_servo_in_velocity_mode_back_into_position_mode(
         await h.stop()
 
     run(main())
+
+
+def test_disarm_does_not_wait_for_the_next_tick(make_bus: Make, run: Run,
+                                                chain: DynamixelChain) -> None:
+    async def main() -> None:
+        h = make_bus(rate_hz=10.0)  # 100 ms between ticks
+        await h.start()
+        latencies = []
+        for _ in range(5):
+            await h.bus.arm()
+            await asyncio.sleep(0.013 * (1 + len(latencies)))  # somewhere between ticks
+            t0 = time.monotonic()
+            assert await h.bus.disarm() is True
+            frame = h.link.wait_frame(lambda p: p.id == BROADCAST_ID
+                                      and is_write(Reg.TORQUE_ENABLE, 0)(p), timeout=1.0)
+            assert frame is not None
+            latencies.append(frame.t - t0)
+            h.link.frames.clear()
+        # waiting for the tick would be 50 ms on average
+        assert sorted(latencies)[2] < 0.02, latencies
+        await h.stop()
+
+    run(main())
