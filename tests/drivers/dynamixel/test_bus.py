@@ -630,7 +630,7 @@ def test_disarm_does_not_wait_for_the_next_tick(make_bus: Make, run: Run,
     async def main() -> None:
         h = make_bus(rate_hz=10.0)  # 100 ms between ticks
         await h.start()
-        latencies = []
+        latencies: list[float] = []
         for _ in range(5):
             await h.bus.arm()
             await asyncio.sleep(0.013 * (1 + len(latencies)))  # somewhere between ticks
