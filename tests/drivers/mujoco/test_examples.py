@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from bbd.config import load_robot
+from bbd.config import load_robot, load_robot_text
 from bbd.examples import Poses
 from bbd.hardware import Hardware, SimOptions, build_hardware, resolve_actuators
 from bbd.runtime import Runtime
@@ -95,8 +95,9 @@ def test_example_robot_simulates_through_its_demo_poses(
 
 
 @contextlib.asynccontextmanager
-async def sim_runtime(name: str) -> AsyncIterator[tuple[Runtime, Hardware, MujocoBus]]:
-    robot = load_robot(ROBOTS / f"{name}.toml")
+async def sim_runtime(name: str, robot: Any = None
+                      ) -> AsyncIterator[tuple[Runtime, Hardware, MujocoBus]]:
+    robot = robot or load_robot(ROBOTS / f"{name}.toml")
     runtime = Runtime(robot)
     hw = await build_hardware(runtime, robot, sim=SimOptions(lockstep=True))
     runtime.actuation = hw
@@ -185,5 +186,32 @@ def test_move_to_then_home_with_real_physics(name: str) -> None:
             assert outcome is not None and outcome.ok, outcome
             for joint, sample in hw.joint_states().items():
                 assert abs(sample.position - runtime.robot.topology.joints[joint].home) < 0.05
+
+    asyncio.run(main())
+
+
+def test_move_into_the_table_times_out() -> None:
+    """The SO-101's table is a real obstacle: lifting the straight arm's
+    shoulder to 1.5 rad drives the gripper into it, so MoveTo never arrives."""
+    path = ROBOTS / "so101.toml"
+    text = path.read_text()
+    fast = text.replace('cancel = ["motion"]\ntimeout = 10.0', 'cancel = ["motion"]\ntimeout = 0.5', 1)
+    assert fast != text
+    robot = load_robot_text(fast, file=str(path), source=path)
+
+    async def main() -> None:
+        async with sim_runtime("so101", robot) as (runtime, hw, bus):
+            await runtime.wait(await runtime.execute("arm"), timeout=10)
+            straight = {"shoulder_lift": 0.0, "elbow_flex": 0.0, "wrist_flex": 0.0}
+            move = await runtime.execute("move_to", {"positions": straight})
+            await pump(bus, lambda: runtime.poll(move) is not None, max_ticks=2000)
+            into = await runtime.execute("move_to", {"positions": {"shoulder_lift": 1.5}})
+            await pump(bus, lambda: runtime.poll(into) is not None, max_ticks=100_000)
+            outcome = runtime.poll(into)
+            assert outcome is not None and outcome.error is not None
+            assert outcome.error.kind == "timeout"
+            lift = hw.joint_states()["shoulder_lift"]
+            assert lift.position < 1.0  # stopped by the table
+            assert abs(lift.effort) > 1.0
 
     asyncio.run(main())
