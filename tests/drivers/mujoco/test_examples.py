@@ -195,7 +195,8 @@ def test_move_into_the_table_times_out() -> None:
     shoulder to 1.5 rad drives the gripper into it, so MoveTo never arrives."""
     path = ROBOTS / "so101.toml"
     text = path.read_text()
-    fast = text.replace('cancel = ["motion"]\ntimeout = 10.0', 'cancel = ["motion"]\ntimeout = 0.5', 1)
+    move_to = 'cancel = ["motion"]\ntimeout = 10.0'  # the first: [commands.move_to]
+    fast = text.replace(move_to, move_to.replace("10.0", "0.5"), 1)
     assert fast != text
     robot = load_robot_text(fast, file=str(path), source=path)
 
