@@ -1,0 +1,159 @@
+"""Throughput of the real daemon: commands per second and subscription fan-out.
+
+1. Commands: completed no-op commands per second (``execute`` with ``wait``,
+   each answered with its Outcome) with 1, 4 and 16 clients, each client one
+   connection pipelining `--depth` requests (default 16; the daemon's
+   per-connection limit is 64). Robot ``bench/robots/noop.toml``: the no-op
+   is in a category with a concurrency limit of 100000, so it is never full.
+   The clients run in a separate process (spawned, uvloop) so they do not
+   share the daemon's interpreter; the daemon's CPU over the same window is
+   read from /proc (100 % = one core).
+2. Fan-out: joint-state events per second delivered to 1, 10 and 50
+   subscribers (one connection each, subscribed to ``["sensor"]``), without
+   and with ``max_rate``. The source is the bench rig: six emulated STS3215
+   servos on a pty in this process, the daemon's Feetech bus polling them at
+   `--rate` Hz (default 500), so the daemon publishes `--rate` JointState
+   messages a second. Delivered = events counted by the clients; the
+   daemon's own per-event `dropped` counts are summed too.
+
+Goal: at least 20,000 commands/s with 16 clients on this 2-core machine.
+With ``--profile`` the 16-client run is repeated with the daemon under
+cProfile and the functions that take the time are printed.
+
+    python bench/throughput.py               # ~50 s
+    python bench/throughput.py --quick       # ~15 s
+    python bench/throughput.py --profile --window 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import pstats
+import sys
+from typing import Any
+
+from benchlib import (
+    Daemon,
+    FeetechRig,
+    header,
+    in_client_process,
+    load_avg,
+    robot_file,
+    table,
+    workdir,
+)
+
+
+def commands(loop: str, clients: list[int], depth: int, warmup: float, window: float,
+             log_level: str) -> tuple[list[list[Any]], dict[int, float]]:
+    rows: list[list[Any]] = []
+    rates: dict[int, float] = {}
+    d = workdir()
+    with Daemon.start(robot_file("noop.toml", d), loop=loop, directory=d,
+                      log_level=log_level) as daemon:
+        for n in clients:
+            w = in_client_process("commands", daemon.pid, path=daemon.socket, clients=n,
+                                  depth=depth, warmup=warmup, window=window)
+            r = w.result
+            rate = r["completed"] / r["seconds"]
+            rates[n] = rate
+            rows.append([loop, n, depth, f"{rate:,.0f}", f"{w.daemon_cpu * 100:.0f} %",
+                         f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
+                         ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "none",
+                         load_avg()])
+    return rows, rates
+
+
+def profile(loop: str, clients: int, depth: int, warmup: float, window: float,
+            log_level: str, top: int = 30) -> str:
+    d = workdir()
+    prof = d / "bbd.prof"
+    with Daemon.start(robot_file("noop.toml", d), loop=loop, directory=d, log_level=log_level,
+                      python_args=["-m", "cProfile", "-o", str(prof)]) as daemon:
+        w = in_client_process("commands", daemon.pid, path=daemon.socket, clients=clients,
+                              depth=depth, warmup=warmup, window=window)
+        daemon.stop()
+        r = w.result
+        rate = r["completed"] / r["seconds"]
+        out = io.StringIO()
+        st = pstats.Stats(str(prof), stream=out)
+        st.strip_dirs().sort_stats("tottime").print_stats(top)
+        head = (f"profile of the daemon's event loop thread (cProfile, {loop}, {clients} "
+                f"clients x {depth}): {rate:,.0f} commands/s under the profiler, "
+                f"{r['completed']} in {r['seconds']:.1f} s\n")
+        text = out.getvalue()
+        # the header lines of pstats are noise here; keep the table
+        text = text[text.find("   ncalls"):] if "   ncalls" in text else text
+        return head + text
+
+
+def fanout(loop: str, rate_hz: float, subs: list[int], max_rate: float, warmup: float,
+           window: float) -> list[list[Any]]:
+    rows: list[list[Any]] = []
+    with FeetechRig.start(rate_hz=rate_hz) as rig, \
+            Daemon.start(rig.robot, loop=loop) as daemon:
+        for n in subs:
+            for mr in (None, max_rate):
+                w = in_client_process("subs", daemon.pid, path=daemon.socket, subs=n,
+                                      max_rate=mr, warmup=warmup, window=window)
+                r = w.result
+                total = sum(r["events"]) / r["seconds"]
+                per = [e / r["seconds"] for e in r["events"]]
+                rows.append([loop, f"{rate_hz:g} Hz", n, f"{mr:g} Hz" if mr else "none",
+                             f"{total:,.0f}", f"{min(per):.0f} / {max(per):.0f}",
+                             sum(r["dropped"]), f"{w.daemon_cpu * 100:.0f} %", load_avg()])
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="~15 s: 2 s windows, uvloop only")
+    ap.add_argument("--loop", choices=["both", "uvloop", "asyncio"], default="both")
+    ap.add_argument("--depth", type=int, default=16, help="requests in flight per client")
+    ap.add_argument("--window", type=float, default=4.0, help="seconds counted per figure")
+    ap.add_argument("--rate", type=float, default=500.0, help="bus rate of the fan-out source")
+    ap.add_argument("--max-rate", type=float, default=50.0, help="subscribers' max_rate (Hz)")
+    ap.add_argument("--log-level", default="info", help="the daemon's (default: info)")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile the daemon under 16 clients (cProfile)")
+    ap.add_argument("--no-fanout", action="store_true")
+    a = ap.parse_args(argv)
+    window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
+    loops = ["uvloop", "asyncio"] if a.loop == "both" and not a.quick else \
+        ["uvloop" if a.loop == "both" else a.loop]
+    header("Throughput", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2])
+
+    rows: list[list[Any]] = []
+    verdicts: list[str] = []
+    for loop in loops:
+        r, rates = commands(loop, [1, 4, 16], a.depth, warmup, window, a.log_level)
+        rows += r
+        best = rates[16]
+        verdicts.append(f"{loop}: {best:,.0f} commands/s with 16 clients "
+                        f"({'MET' if best >= 20_000 else 'NOT MET'}: goal >= 20,000)")
+    print("## Commands (execute+wait of a no-op)\n")
+    print(table(["loop", "clients", "depth", "commands/s", "daemon CPU", "client CPU",
+                 "errors", "load"], rows))
+    print()
+    for v in verdicts:
+        print(v)
+    print()
+
+    if not a.no_fanout:
+        frows: list[list[Any]] = []
+        for loop in loops[:1] if a.quick else loops:
+            frows += fanout(loop, a.rate, [1, 10, 50], a.max_rate, warmup, window)
+        print("## Fan-out (JointState events from the bus to subscribers)\n")
+        print(table(["loop", "source", "subscribers", "max_rate", "events/s delivered",
+                     "per sub min / max", "dropped", "daemon CPU", "load"], frows))
+        print()
+
+    if a.profile:
+        print("## Profile\n")
+        print(profile("uvloop", 16, a.depth, warmup, window, a.log_level))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
