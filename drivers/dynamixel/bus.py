@@ -663,6 +663,7 @@ class DynamixelBus(Bus):
     def scan(self, ids: Iterable[int] = ALL_IDS) -> list[ServoInfo]:
         """Ping each id (one try each) and list the servos that answered.
         Beats the heartbeat between pings: a full scan takes about a second."""
+        self._refuse_while_armed("scan")
         found: list[ServoInfo] = []
         for servo_id in ids:
             got = self._ping_raw(servo_id, 0)
@@ -673,7 +674,8 @@ class DynamixelBus(Bus):
 
     def reboot(self, servo_id: int) -> ServoInfo:
         """REBOOT one servo (clears a hardware error shutdown; torque comes back
-        off), then ping it until it answers again."""
+        off), then ping it until it answers again. Refused while armed."""
+        self._refuse_while_armed("reboot")
         result, _error = self._io("reboot", lambda: self.ph.reboot(self.port, servo_id),
                                  servo_id)
         if result != COMM_SUCCESS:
@@ -689,9 +691,13 @@ class DynamixelBus(Bus):
                                device=servo_id, fault="missing")
         self._record_hardware(servo_id, self._read(servo_id, Reg.HARDWARE_ERROR_STATUS,
                                                    check=False))
-        if self.torque_on:
-            self.torque_on = False  # the rebooted servo is limp; say so
         return self._info(servo_id, got[0])
+
+    def _refuse_while_armed(self, what: str) -> None:
+        # a scan outlasts the servos' bus watchdog; a reboot drops one joint
+        if self.torque_on:
+            raise BusFault(self.name, f"{what} refused while armed; disarm first",
+                           fault="armed")
 
     def _info(self, servo_id: int, number: int) -> ServoInfo:
         fw = self.firmware.get(servo_id)

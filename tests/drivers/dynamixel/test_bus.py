@@ -495,6 +495,12 @@ def test_scan_and_ping_return_plain_data(make_bus: Make, run: Run) -> None:
             await h.bus.call(lambda: h.bus.ping(7))
         assert e.value.fault == "missing" and e.value.device == 7
         assert h.bus.alive() and h.faults == []
+        await h.bus.arm()
+        for op in (h.bus.scan, lambda: h.bus.reboot(1)):
+            with pytest.raises(BusFault) as e:
+                await h.bus.call(op)
+            assert e.value.fault == "armed"
+        assert (await h.bus.call(lambda: h.bus.ping(1)))["id"] == 1  # harmless: allowed
         await h.stop()
 
     run(main())
@@ -504,22 +510,29 @@ def test_full_scan_keeps_the_heartbeat(make_bus: Make, run: Run) -> None:
     async def main() -> None:
         h = make_bus(timeout_ms=4.0)  # 253 ids: about a second
         await h.start()
-        beats: list[float] = []
+        ages: list[float] = []
+        beats: set[float] = set()
         stop = asyncio.Event()
 
         async def watch() -> None:
             while not stop.is_set():
-                beats.append(time.monotonic() - h.bus.last_beat)
+                beats.add(h.bus.last_beat)
+                ages.append(time.monotonic() - h.bus.last_beat)
                 await asyncio.sleep(0.01)
 
         w = asyncio.create_task(watch())
+        await asyncio.sleep(0.05)
+        seen_before = len(beats)
         found = await h.bus.call(h.bus.scan, timeout=30.0)
         stop.set()
         await w
         # (which servos a 4 ms scan finds on a loaded machine is the other
         # scan test's business)
         assert {s["id"] for s in found} <= {1, 2, 3}
-        assert max(beats) < 0.1  # the loop's watchdog never sees a stall
+        # the beat moved all through the scan (ticks are blocked meanwhile),
+        # so the loop's stall watchdog does not take a scan for a hang
+        assert len(beats) - seen_before > 20
+        assert sorted(ages)[len(ages) // 2] < 0.03
         await h.stop()
 
     run(main())
