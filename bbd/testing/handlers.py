@@ -58,23 +58,24 @@ class Hang(Command):
 
 
 class Stubborn(Command):
-    """Ignores cancellation: keeps running `ignore` seconds after each cancel
-    (forever when `ignore` is 0). Then returns Ok("too late")."""
+    """Ignores cancellation: after the first cancel it keeps running for
+    `ignore` seconds (loop time), swallowing further cancels, then returns
+    Ok("too late"). A handler that ignores cancellation *forever* would also
+    block the event loop's own shutdown, so none is provided."""
 
-    def __init__(self, ignore: float = 0.0) -> None:
+    def __init__(self, ignore: float = 30.0) -> None:
         super().__init__(ignore=ignore)
         self.ignore = ignore
 
     async def handle_command(self, goal: dict[str, Any], ctx: Context) -> Result | None:
-        while True:
-            try:
-                await asyncio.Event().wait()
-            except asyncio.CancelledError:
-                if self.ignore == 0:
-                    continue
-                with contextlib.suppress(asyncio.CancelledError):
-                    await asyncio.sleep(self.ignore)
-                return Ok("too late")
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.Event().wait()
+        deadline = loop.time() + self.ignore
+        while loop.time() < deadline:
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.sleep(deadline - loop.time())
+        return Ok("too late")
 
 
 class Garbage(Command):
@@ -137,7 +138,8 @@ class Ticker(Command):
     }
 
     async def handle_command(self, goal: dict[str, Any], ctx: Context) -> Result | None:
-        self.goal, self.ctx, self.times = goal, ctx, []
+        self.goal, self.ctx = goal, ctx
+        self.times: list[float] = []
         ctx.send_after(goal["period"], "tick")
         return None
 

@@ -336,7 +336,8 @@ def test_argument_defaults_and_choices_must_fit_the_type() -> None:
     assert error(base + 'type = "int"\ndefault = "a"\n').path == "commands.c.arguments.x.default"
     assert error(base + 'type = "str"\nchoices = ["a", 1]\n').path == \
         "commands.c.arguments.x.choices[1]"
-    assert "expected one of" in error(base + 'type = "str"\nchoices = ["a"]\ndefault = "b"\n').message
+    e = error(base + 'type = "str"\nchoices = ["a"]\ndefault = "b"\n')
+    assert "expected one of" in e.message
     assert "required" in error(base + 'type = "int"\nrequired = true\ndefault = 1\n').message
 
 
