@@ -577,11 +577,7 @@ class Execution:
         if self.finished or self.stopping:
             return
         if self.handler is None:
-            if is_command_class(self.spec.handler):
-                # not constructed yet (still starting): the default applies
-                self.stop("disarmed", f"stopped: robot is {state.value}",
-                          {"safety": state.value})
-                return
+            # a plain handler, or a Command not constructed yet: the default applies
             self.stop("disarmed", f"stopped: robot is {state.value}", {"safety": state.value})
             return
         try:

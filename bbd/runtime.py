@@ -211,8 +211,12 @@ class Runtime:
         except BbdError as e:
             raise self._refuse(e) from None
         self._check_states(spec)
-        victims = [ex for cat in spec.cancel for ex in self._by_category[cat].values()]
-        if victims:
+        # a few rounds: another execute may have started a command in one of
+        # our cancel categories while we waited (the latest request wins)
+        for _ in range(3):
+            victims = [ex for cat in spec.cancel for ex in self._by_category[cat].values()]
+            if not victims:
+                break
             for ex in victims:
                 ex.stop("cancelled", f"cancelled by {name}", {"by": name})
             await self._settle(victims)

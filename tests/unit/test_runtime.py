@@ -521,3 +521,44 @@ def test_basic_flow_on_every_loop(any_loop, robot: Robot) -> None:  # type: igno
             assert rt.state().state == "idle"
 
     any_loop(body)
+
+
+def test_racing_preemptions_the_latest_wins(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    async def body() -> None:
+        async with started_runtime(robot, armed=True, speed=0.1) as (rt, _):
+            first = await rt.execute("move_to", {"positions": {"elbow": 1.0}})
+            await settle()
+            a, b = await asyncio.gather(
+                rt.execute("move_to", {"positions": {"elbow": 0.5}}),
+                rt.execute("move_to", {"positions": {"elbow": 0.2}}))
+            outs = [await rt.wait(x) for x in (first, a, b)]
+            assert [o.ok for o in outs] == [False, False, True]
+            assert outs[1].error is not None and outs[1].error.kind == "cancelled"
+
+    arun(body)
+
+
+def test_joints_come_from_sensor_messages_without_actuation(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    from bbd.messages import JointState
+
+    async def body() -> None:
+        rt = Runtime(robot)
+        await rt.start()
+        assert rt.joints() == {}
+        rt.pubsub.publish(["sensor", "arm"], JointState(
+            names=["shoulder", "elbow"], positions=[0.1, 0.2], velocities=[1.0, 2.0],
+            efforts=[0.0, 0.5]), ts=1234.0)
+        j = rt.joints()
+        assert (j["elbow"].position, j["elbow"].velocity, j["elbow"].effort, j["elbow"].ts) == \
+            (0.2, 2.0, 0.5, 1234.0)
+        await rt.shutdown()
+
+    arun(body)
+
+
+def test_joints_come_from_the_actuation(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    async def body() -> None:
+        async with started_runtime(robot) as (rt, _):
+            assert set(rt.joints()) == {"shoulder", "elbow", "gripper"}
+
+    arun(body)
