@@ -406,6 +406,23 @@ class RawClient(asyncio.Protocol):
             self.transport.close()
 
 
+def call_once(path: str, method: str, params: dict[str, Any] | None = None) -> Any:
+    """One request on a fresh connection, from synchronous code.
+
+    Example::
+
+        stats = call_once(d.socket, "stats")
+    """
+    async def go() -> Any:
+        c = await RawClient.connect(path)
+        try:
+            return await c.call(method, params)
+        finally:
+            c.close()
+
+    return run(go(), "asyncio")
+
+
 def request_frame(rid: int, method: str, params: dict[str, Any] | None = None) -> bytes:
     """An encoded request frame (for timing the write itself)."""
     return encode_frame(_ENCODER.encode({"id": rid, "method": method, "params": params or {}}))
@@ -592,7 +609,9 @@ class Window:
 
     result: dict[str, Any]
     daemon_cpu: float  # fraction of one core
-    daemon_threads: dict[str, float]  # fraction of one core, per thread name
+    daemon_threads: dict[str, float]  # fraction of one core: "loop", "threads"
+    t_start: float = 0.0  # monotonic: the measuring window
+    t_end: float = 0.0
 
 
 def in_client_process(kind: str, daemon_pid: int, loop: str = "uvloop",
@@ -626,7 +645,7 @@ def in_client_process(kind: str, daemon_pid: int, loop: str = "uvloop",
                 dt = time.monotonic() - t0
                 cpu, th = proc_cpu_s(daemon_pid), thread_cpu_s(daemon_pid)
                 threads = {k: (v - th0.get(k, 0.0)) / dt for k, v in th.items()}
-                return Window(value, (cpu - cpu0) / dt, threads)
+                return Window(value, (cpu - cpu0) / dt, threads, t0, t0 + dt)
             else:
                 raise RuntimeError(f"client process failed: {value}")
     finally:

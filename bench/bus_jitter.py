@@ -1,0 +1,202 @@
+"""Bus loop jitter and tick cost: six Feetech servos at 100 and 500 Hz, idle and
+with the RPC server under load.
+
+Setup: the bench rig, six emulated STS3215 servos (``drivers.feetech.emulator``)
+on a pty owned by this process, and the real daemon started on
+``bench/robots/feetech6.toml`` with its bus port pointing at that pty and
+``rate_hz`` set per run; the robot is armed. Each (rate, load) pair is a fresh
+daemon. "loaded" = a separate client process keeping 16 connections x 16
+``execute``+wait of a no-op in flight for the whole window.
+
+Two views of the same loop:
+- wire: the time every sync read request (instruction 0x82) arrived at the
+  emulator (CLOCK_MONOTONIC). Ticks are due on a fixed grid of 1/rate; a
+  frame's lateness is its offset from that grid, less the smallest offset
+  seen (the fixed cost from the deadline to the frame being on the wire), so
+  it is below one period by construction; grid slots with no frame are missed
+  ticks.
+- daemon: ``stats`` (hardware section): lateness of the bus thread's wake-up
+  against its deadline and CPU time per tick (thread time: sync write + sync
+  read + hand-off), over the last 2048 ticks, plus the event loop's lag.
+
+Sync read time: the same six-servo sync read timed on the bus thread of a
+FeetechBus run in this process against a second emulated chain, next to the
+wire-time floor at the baud rate (bytes on the wire x 10 bits / baud; the
+pty itself has no baud timing, so what is measured is the software path).
+
+Goal: p99 jitter under 1 ms.
+
+    python bench/bus_jitter.py               # ~50 s: 8 s windows
+    python bench/bus_jitter.py --quick       # ~15 s: 2 s windows
+    python bench/bus_jitter.py --window 30 --rates 100 200 500 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import statistics
+import sys
+import time
+from typing import Any
+
+from benchlib import (
+    SERVO_IDS,
+    Daemon,
+    Dist,
+    FeetechRig,
+    call_once,
+    header,
+    in_client_process,
+    is_sync_read,
+    load_avg,
+    proc_cpu_s,
+    table,
+)
+
+
+def wire_lateness(times: list[float], rate: float) -> tuple[Dist, int, float]:
+    """(lateness in µs on the tick grid, missed slots, achieved rate in Hz).
+
+    The grid's phase is not known from outside, but lateness is one-sided:
+    frames bunch just after their deadlines. So each arrival's phase within a
+    period is taken, and the grid is put at the end of the largest empty stretch
+    of phases (circularly): every frame is then less than one period late, and
+    the least late one is late by 0 (the fixed cost from deadline to wire).
+    """
+    if len(times) < 3:
+        return Dist.of([]), 0, math.nan
+    period = 1.0 / rate
+    t0 = times[0]
+    phases = sorted((t - t0) % period for t in times)
+    gaps = [(phases[(i + 1) % len(phases)] - phases[i]) % period for i in range(len(phases))]
+    start = phases[(max(range(len(gaps)), key=gaps.__getitem__) + 1) % len(phases)]
+    late = [((t - t0 - start) % period) * 1e6 for t in times]
+    slots = {math.floor((t - t0 - start) / period) for t in times}
+    missed = max(slots) - min(slots) + 1 - len(slots)
+    achieved = (len(times) - 1) / (times[-1] - t0)
+    return Dist.of(late), missed, achieved
+
+
+def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str
+            ) -> dict[str, Any]:
+    with FeetechRig.start(rate_hz=rate) as rig, Daemon.start(rig.robot, loop=loop) as daemon:
+        out = call_once(daemon.socket, "execute", {"command": "arm", "wait": True})
+        if not out["ok"]:
+            raise RuntimeError(f"arm failed: {out}")
+        before = call_once(daemon.socket, "stats")["hardware"]["arm"]
+        if loaded:
+            w = in_client_process("commands", daemon.pid, loop=loop, path=daemon.socket,
+                                  clients=16, depth=16, warmup=warmup, window=window)
+            t_start, t_end = w.t_start, w.t_start + w.result["seconds"]
+            cpu = w.daemon_cpu
+            load_rate = w.result["completed"] / w.result["seconds"]
+        else:
+            time.sleep(warmup)
+            c0, t_start = proc_cpu_s(daemon.pid), time.monotonic()
+            time.sleep(window)
+            t_end = time.monotonic()
+            cpu = (proc_cpu_s(daemon.pid) - c0) / (t_end - t_start)
+            load_rate = 0.0
+        stats = call_once(daemon.socket, "stats")
+        hw = stats["hardware"]["arm"]
+        times = [f.t for f in list(rig.link.frames)
+                 if t_start <= f.t <= t_end and is_sync_read(f.packet)]
+    late, missed, achieved = wire_lateness(times, rate)
+    return {
+        "rate": rate, "loaded": loaded, "wire": late, "wire_missed": missed,
+        "achieved": achieved, "ticks": hw["ticks"] - before["ticks"],
+        "missed": hw["missed_ticks"] - before["missed_ticks"],
+        "failed": hw["failed_ticks"] - before["failed_ticks"],
+        "late_us": hw["lateness_us"], "cpu_us": hw["tick_cpu_us"],
+        "lag_max_ms": stats.get("loop", {}).get("lag_max_ms", math.nan),
+        "daemon_cpu": cpu, "load_rate": load_rate, "load": load_avg(),
+    }
+
+
+async def _sync_read_times(n: int) -> tuple[list[float], int, int, int]:
+    """n sync reads of six servos on a FeetechBus in this process: µs each."""
+    from bbd.config import BusConfig, load_robot
+    from bbd.hardware import resolve_actuators
+    from drivers.feetech import codec
+    from drivers.feetech.bus import FeetechBus
+    from drivers.feetech.table import STATE_BLOCK
+
+    with FeetechRig.start(rate_hz=100) as rig:
+        robot = load_robot(str(rig.robot))
+        cfg = robot.buses["arm"]
+        bus = FeetechBus("arm", BusConfig(driver="feetech", port=rig.link.path,
+                                          baudrate=cfg.baudrate, rate_hz=10.0),
+                         resolve_actuators(robot, "arm"))
+        bus.start(asyncio.get_running_loop(), on_state=lambda *a: None,
+                  on_fault=lambda f: print("bus fault:", f, file=sys.stderr))
+        await bus.ready
+
+        def measure() -> list[float]:
+            out: list[float] = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                bus.read()
+                out.append((time.perf_counter() - t0) * 1e6)
+            return out
+
+        try:
+            times = await bus.call(measure, timeout=120)
+        finally:
+            await asyncio.to_thread(bus.stop)
+        address, length = STATE_BLOCK
+        request = len(codec.sync_read(address, length, SERVO_IDS))
+        reply = len(codec.status(1, 0, bytes(length)))
+        return times, request, reply, cfg.baudrate
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="~15 s: 2 s windows")
+    ap.add_argument("--window", type=float, default=8.0, help="seconds measured per run")
+    ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 500.0])
+    ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
+    ap.add_argument("--reads", type=int, default=3000, help="sync reads timed in-process")
+    a = ap.parse_args(argv)
+    window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
+    header("Bus loop jitter (6 x STS3215, Feetech)", __doc__.split("\n\n", 1)[1]
+           .rsplit("\n\n", 1)[0])
+    results = [run_one(rate, loaded, warmup, window, a.loop)
+               for rate in a.rates for loaded in (False, True)]
+    rows = []
+    for r in results:
+        w: Dist = r["wire"]
+        rows.append([
+            f"{r['rate']:g} Hz", f"loaded ({r['load_rate']:,.0f} cmd/s)" if r["loaded"]
+            else "idle", f"{r['achieved']:.1f}",
+            f"{w.p50:.0f} / {w.p99:.0f} / {w.max:.0f}",
+            f"{r['late_us']['p50']:.0f} / {r['late_us']['p99']:.0f} / {r['late_us']['max']:.0f}",
+            f"{r['cpu_us']['p50']:.0f} / {r['cpu_us']['p99']:.0f}",
+            f"{r['missed']} / {r['wire_missed']}", r["failed"], f"{r['lag_max_ms']:.1f}",
+            f"{r['daemon_cpu'] * 100:.0f} %", r["load"]])
+    print(table(["rate", "RPC load", "achieved Hz", "wire lateness p50/p99/max us",
+                 "thread lateness p50/p99/max us", "tick CPU p50/p99 us",
+                 "missed (stats / wire)", "failed", "loop lag max ms", "daemon CPU",
+                 "load"], rows))
+    print()
+    worst = max(max(r["wire"].p99, r["late_us"]["p99"]) for r in results)
+    print(f"worst p99 lateness (wire or thread) {worst / 1e3:.2f} ms "
+          f"({'MET' if worst < 1000 else 'NOT MET'}: goal p99 < 1 ms)")
+    print()
+    n = 500 if a.quick else a.reads
+    times, req, rep, baud = asyncio.run(_sync_read_times(n))
+    wire_bytes = req + rep * len(SERVO_IDS)
+    floor_us = wire_bytes * 10 / baud * 1e6
+    d = Dist.of(times)
+    print(f"sync read of {len(SERVO_IDS)} servos (present position/velocity/load, 6 bytes "
+          f"each): {d.fmt('us')}, mean {statistics.fmean(times):.0f} us, on the pty")
+    print(f"wire-time floor at {baud:,} baud: {req} + {len(SERVO_IDS)} x {rep} = {wire_bytes} "
+          f"bytes = {floor_us:.0f} us (8N1, return delay 0); measured p50 / floor = "
+          f"{d.p50 / floor_us:.2f}; on hardware expect about floor + software "
+          f"= {floor_us + d.p50:.0f} us plus the adapter's USB latency (load {load_avg()})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

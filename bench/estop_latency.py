@@ -1,0 +1,157 @@
+"""E-stop latency: ``safety.disarm`` on the socket to the torque-off frame on the wire.
+
+Setup: the bench rig, six emulated STS3215 servos on a pty owned by this
+process, and the real daemon on ``bench/robots/feetech6.toml`` (Feetech bus at
+`--rate` Hz, default 100). Each repetition: arm (``execute arm``, wait), wait
+a random 0-1 period so the request lands anywhere in the bus tick, take
+CLOCK_MONOTONIC and write the ``safety.disarm`` request on the daemon's Unix
+socket, then find the first torque-off request the emulator received after
+that instant (a write of Torque Enable, addr 40, = 0 to any id or the
+broadcast id, or a sync write of it; the daemon sends the broadcast on its
+emergency fd first). The emulator stamps each frame with CLOCK_MONOTONIC when
+it has read and parsed it; both clocks are the same system-wide clock on Linux.
+Also reported: the time until the daemon answered (disarm confirmed: torque
+read back as off from every servo).
+
+Runs idle and with the RPC server under load (a client process keeping 16
+connections x 16 ``execute``+wait of a no-op in flight; the e-stop cancels
+them, and they are refused while disarming: that is expected).
+
+Goal: under 5 ms p99.
+
+    python bench/estop_latency.py            # ~40 s: 300 repetitions idle + loaded
+    python bench/estop_latency.py --quick    # ~10 s: 60 + 60
+    python bench/estop_latency.py -n 2000 --rate 500
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import random
+import sys
+import threading
+import time
+from typing import Any
+
+from benchlib import (
+    Daemon,
+    Dist,
+    FeetechRig,
+    RawClient,
+    Window,
+    header,
+    in_client_process,
+    is_torque_off,
+    load_avg,
+    request_frame,
+    table,
+)
+
+
+async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
+                 until: threading.Event | None = None) -> dict[str, Any]:
+    c = await RawClient.connect(sock)
+    wire: list[float] = []
+    answer: list[float] = []
+    missing = 0
+    arm_failures = 0
+    loop = asyncio.get_running_loop()
+    for _ in range(n):
+        if until is not None and until.is_set():
+            break
+        out = await c.call("execute", {"command": "arm", "wait": True})
+        if not out["ok"]:
+            arm_failures += 1
+            await c.call("safety.disarm", {"reason": "bench reset"})
+            continue
+        await asyncio.sleep(random.random() / rate)
+        rid = c.next_id
+        c.next_id += 1
+        fut: asyncio.Future[Any] = loop.create_future()
+        c.pending[rid] = fut
+        frame = request_frame(rid, "safety.disarm", {"reason": "bench"})
+        t0 = time.monotonic()
+        c.write_raw(frame)
+        res = await fut
+        t1 = time.monotonic()
+        if res.get("error") is not None or res["result"]["state"] != "disarmed":
+            raise RuntimeError(f"safety.disarm answered {res}")
+        answer.append((t1 - t0) * 1e6)
+        # the disarm is confirmed by a read-back, so its frame is in by now
+        first = None
+        for f in reversed(rig.link.frames):
+            if f.t < t0:
+                break
+            if is_torque_off(f.packet):
+                first = f.t
+        if first is None:
+            missing += 1
+        else:
+            wire.append((first - t0) * 1e6)
+    c.close()
+    return {"wire": Dist.of(wire), "answer": Dist.of(answer), "missing": missing,
+            "arm_failures": arm_failures, "load": load_avg()}
+
+
+def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool
+             ) -> dict[str, Any]:
+    if not loaded:
+        res = asyncio.run(estops(rig, daemon.socket, n, rate))
+        res["cmd_rate"] = 0.0
+        return res
+    done = threading.Event()
+    box: list[Window] = []
+    started = threading.Event()
+
+    def load() -> None:
+        try:
+            started.set()
+            box.append(in_client_process("commands", daemon.pid, path=daemon.socket,
+                                         clients=16, depth=16, warmup=1.0,
+                                         window=max(3.0, n * 0.03)))
+        finally:
+            done.set()
+
+    th = threading.Thread(target=load, daemon=True)
+    th.start()
+    started.wait()
+    time.sleep(1.5)  # the client process is up and loading the daemon
+    res = asyncio.run(estops(rig, daemon.socket, n, rate, until=done))
+    th.join(60)
+    w = box[0] if box else None
+    res["cmd_rate"] = w.result["completed"] / w.result["seconds"] if w else 0.0
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("-n", type=int, default=300, help="repetitions per case")
+    ap.add_argument("--quick", action="store_true", help="~10 s: 60 repetitions per case")
+    ap.add_argument("--rate", type=float, default=100.0, help="bus rate_hz")
+    ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
+    a = ap.parse_args(argv)
+    n = 60 if a.quick else a.n
+    header("E-stop latency (safety.disarm -> torque-off frame)",
+           __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
+    rows = []
+    worst = 0.0
+    with FeetechRig.start(rate_hz=a.rate) as rig, Daemon.start(rig.robot, loop=a.loop) as d:
+        for loaded in (False, True):
+            r = run_case(rig, d, n, a.rate, loaded)
+            w, ans = r["wire"], r["answer"]
+            worst = max(worst, w.p99)
+            rows.append([f"{a.rate:g} Hz", f"loaded ({r['cmd_rate']:,.0f} cmd/s)" if loaded
+                         else "idle", w.n, f"{w.p50 / 1e3:.2f}", f"{w.p99 / 1e3:.2f}",
+                         f"{w.max / 1e3:.2f}", f"{ans.p50 / 1e3:.2f} / {ans.p99 / 1e3:.2f} / "
+                         f"{ans.max / 1e3:.2f}", r["missing"], r["load"]])
+    print(table(["bus", "RPC load", "n", "wire p50 ms", "wire p99 ms", "wire max ms",
+                 "answer p50/p99/max ms", "no frame", "load"], rows))
+    print()
+    print(f"worst p99 {worst / 1e3:.2f} ms ({'MET' if worst < 5000 else 'NOT MET'}: "
+          "goal p99 < 5 ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
