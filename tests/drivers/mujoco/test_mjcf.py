@@ -294,3 +294,39 @@ def test_generated_so101_falls_like_the_official_mjcf(example: Callable[[str], A
     generated, reference = trajectories
     assert max(abs(g) for g in generated) > 0.1  # it did fall
     assert generated == pytest.approx(reference, abs=0.01), (generated, reference)
+
+
+def _tetrahedron_stl(path: Path) -> None:
+    import struct
+
+    v = [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (0.0, 0.05, 0.0), (0.0, 0.0, 0.05)]
+    faces = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+    out = bytearray(80) + struct.pack("<I", len(faces))
+    for f in faces:
+        out += struct.pack("<3f", 0.0, 0.0, 0.0)
+        for i in f:
+            out += struct.pack("<3f", *v[i])
+        out += b"\0\0"
+    path.write_bytes(bytes(out))
+
+
+def test_mesh_shapes_are_found_next_to_the_robot_file_and_continuous_joints_are_free(
+        tmp_path: Path) -> None:
+    (tmp_path / "meshes").mkdir()
+    _tetrahedron_stl(tmp_path / "meshes" / "part.stl")
+    topo, acts = _two_link()
+    links = dict(topo.links)
+    links["upper"] = Link("upper", links["upper"].inertial,
+                          visual=Geometry(GeometryKind.MESH, (2.0, 2.0, 2.0),
+                                          mesh="meshes/part.stl"))
+    joints = dict(topo.joints)
+    j1 = joints["j1"]
+    joints["j1"] = Joint("j1", JointType.CONTINUOUS, j1.parent, j1.child, j1.origin, j1.axis,
+                         Limits(velocity=2.0, effort=3.0))
+    free = [Actuator("j1", "j1", acts[0].config, -math.inf, math.inf, 2.0, 3.0, "continuous"),
+            acts[1]]
+    sim = load_model(Topology(links, joints), SimulationConfig(), free, tmp_path)
+    m = sim.model
+    assert m.nmesh == 1
+    assert m.jnt_limited[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "j1")] == 0
+    assert m.actuator_ctrllimited[sim.index["j1"].actuator] == 0
