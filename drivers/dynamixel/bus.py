@@ -216,7 +216,6 @@ class DynamixelBus(Bus):
         self._sync_write: Any = None
         self._estop_fd = -1
         self._estop_lock = threading.Lock()
-        self._profile: dict[int, int] = {}
         self._hw_poll_next = 0.0
         self._hw_poll_index = 0
         self._last_sync_read = time.monotonic()
@@ -331,7 +330,9 @@ class DynamixelBus(Bus):
         except _PORT_GONE as e:
             raise BusFault(self.name, f"cannot open {cfg.port}: {e}", fault="unplugged") from e
         self.port, self.ph = port, PacketHandler(2.0)
-        self._profile.clear()
+        # whatever the last run left, the handshake turns torque off
+        self.torque_on = False
+        self._watchdog_s = 0.0
         try:
             self._handshake()
         except BaseException:
@@ -445,7 +446,6 @@ class DynamixelBus(Bus):
             ticks = m.to_ticks(a.clamp(goal))
             v = velocities.get(joint)
             profile = self.profile_units(spec, m, v if v is not None else a.max_velocity)
-            self._profile[a.id] = profile
             data = profile.to_bytes(4, "little") + ticks.to_bytes(4, "little", signed=True)
             sw.addParam(a.id, list(data))
         if not goals:

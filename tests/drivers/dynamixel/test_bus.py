@@ -473,6 +473,7 @@ def test_unplug_is_a_prompt_fatal_fault_and_replug_reopens(
         n = len(h.states)
         await h.until(lambda: len(h.states) > n, what="readings after replug")
         assert all(chain.register(i, Reg.TORQUE_ENABLE) == 0 for i in chain.servos)
+        assert not h.bus.torque_on  # the bus agrees: it comes back disarmed
         await h.stop()
 
     run(main())
