@@ -628,6 +628,8 @@ class _Builder:
             raise self.err(path + ".category", f"unknown category {cf.category!r}; expected "
                            "one of: " + ", ".join(categories))
         allowed = self.expand(cf.allowed_states, states, path + ".allowed_states", "state")
+        if not allowed:
+            raise self.err(path + ".allowed_states", "expected at least one state (or '*')")
         cancel = self.expand(cf.cancel, categories, path + ".cancel", "category")
         timeout = None
         if cf.timeout is not None:

@@ -658,3 +658,40 @@ def test_fake_actuation_moves_on_the_loop_clock(arun, robot: Robot) -> None:  # 
         assert act.set_positions({"elbow": 9.0}) == {"elbow": 1.5}  # clamped
 
     arun(body)
+
+
+def test_timeouts_send_after_and_abandonment_on_every_loop(any_loop) -> None:  # type: ignore[no-untyped-def]
+    robot = load_robot_text("""name = "r"
+[commands.hang]
+handler = "bbd.testing.handlers:Hang"
+allowed_states = ["*"]
+timeout = 0.02
+[commands.ticker]
+handler = "bbd.testing.handlers:Ticker"
+allowed_states = ["*"]
+category = "other"
+[commands.stubborn]
+handler = "bbd.testing.handlers:Stubborn"
+options = { ignore = 0.2 }
+allowed_states = ["*"]
+category = "third"
+[categories.other]
+[categories.third]
+""")
+
+    async def body() -> None:
+        async with started_runtime(robot, cancel_grace=0.02) as (rt, _):
+            h = await rt.execute("hang")
+            t = await rt.execute("ticker", {"count": 2, "period": 0.01})
+            s = await rt.execute("stubborn")
+            await settle()
+            rt.cancel(s)
+            assert kind(await rt.wait(h)) == "timeout"
+            ticks = (await rt.wait(t)).value["ticks"]
+            assert len(ticks) == 2 and ticks[1] > ticks[0]
+            out = await rt.wait(s)
+            assert kind(out) == "cancelled" and out.error.data["abandoned"] is True  # type: ignore[union-attr]
+            assert rt.state().executing == []
+            await asyncio.sleep(0.25)  # let the stubborn task end before the loop closes
+
+    any_loop(body)

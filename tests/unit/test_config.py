@@ -271,6 +271,8 @@ def test_toml_syntax_error() -> None:
         ('[states.executing]\n', "states.executing", "reserved"),
         ('[categories.m]\nconcurrency_limit = 0\n', "categories.m.concurrency_limit",
          ">= 1"),
+        ('[commands.m]\nhandler = "bbd.commands:Noop"\nallowed_states = []\n',
+         "commands.m.allowed_states", "at least one state"),
         ('[commands.m]\nhandler = "bbd.commands:Noop"\ntimeout = -1\n', "commands.m.timeout",
          "positive"),
         ('[commands.m]\nhandler = "bbd.commands:Noop"\ntimeout = "3 mm"\n', "commands.m.timeout",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from bbd.messages import JointState, Text, Transition
 from bbd.pubsub import PubSub
@@ -147,3 +149,26 @@ def test_messages_carry_topic_and_a_unix_timestamp() -> None:
 def test_bad_topics_are_refused(bad: list[object]) -> None:
     with pytest.raises(ValueError):
         PubSub().publish(bad, js(0.0))  # type: ignore[arg-type]
+
+
+@given(n=st.integers(0, 60), maxsize=st.integers(1, 20), reads=st.integers(0, 60))
+def test_queue_keeps_the_newest_and_accounts_for_every_message(n: int, maxsize: int,
+                                                               reads: int) -> None:
+    ps = PubSub()
+    sub = ps.subscribe(["q"], maxsize=maxsize)
+    got: list[float] = []
+    dropped = 0
+    for i in range(n):
+        ps.publish(["q"], js(float(i)))
+        if i < reads:  # interleave some reads
+            m = sub.get_nowait()
+            got.append(m.payload.positions[0])
+            dropped += m.dropped
+    for m in drain(sub):
+        got.append(m.payload.positions[0])
+        dropped += m.dropped
+    assert got == sorted(got)  # order kept
+    assert len(got) + dropped == n  # nothing lost silently
+    assert sub.qsize() == 0 and sub.dropped == 0
+    if n:
+        assert got[-1] == n - 1  # the newest always survives
