@@ -42,6 +42,17 @@ SO101 = ROOT / "etc" / "robots" / "so101.toml"
 #: a pan joint plus a boom its servo cannot hold up (MoveTo timeout)
 WEAK_BOOM = ROBOTS / "weak_boom.toml"
 
+def _has_uvloop() -> bool:
+    try:
+        import uvloop  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+#: event loops the daemon runs on here (`bbd --loop`)
+LOOPS = ["asyncio", *(["uvloop"] if _has_uvloop() else [])]
+
 #: bus ticks per simulated second of the example robots ([simulation] rate_hz)
 TICKS_PER_S = 100
 
@@ -91,6 +102,22 @@ class SimDaemon:
         self.close()
 
 
+def robot_variant(directory: Path, base: Path, old: str, new: str) -> Path:
+    """A copy of robot file `base` in `directory` with the text `old` (which
+    must occur exactly once) replaced by `new`: the example as shipped, but
+    for one setting a test needs.
+
+    Example::
+
+        robot_variant(tmp_path, SO101, "timeout = 10.0  # move_to", "timeout = 1.0")
+    """
+    text = base.read_text()
+    assert text.count(old) == 1, f"{old!r} occurs {text.count(old)} times in {base}"
+    path = directory / base.name
+    path.write_text(text.replace(old, new))
+    return path
+
+
 def daemon_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
@@ -121,12 +148,13 @@ def spawn_sim(robot: Path = SO101, *, lockstep: bool = True, speed: float | None
 
 
 def wait_ready(daemon: SimDaemon, timeout: float = 20.0) -> SimDaemon:
-    """Block until READY=1; fails with the daemon's log if it exits first."""
+    """Block until READY=1 and the first joint readings; fails with the
+    daemon's log if it exits first."""
     deadline = time.monotonic() + timeout
     while True:
         try:
             daemon.notify.wait_for("READY=1", timeout=0.2)
-            return daemon
+            break
         except TimeoutError:
             if daemon.proc.poll() is not None:
                 daemon.close()
@@ -136,6 +164,17 @@ def wait_ready(daemon: SimDaemon, timeout: float = 20.0) -> SimDaemon:
                 daemon.close()
                 raise AssertionError(f"bbd not ready in {timeout} s; log:\n"
                                      f"{daemon.logs()}") from None
+    # READY=1 comes once the bus handshake is done; its first reading reaches
+    # the daemon's loop a moment later (even in lockstep: the bus reads once
+    # before it waits for the first step). Tests start from a known pose.
+    with daemon.client() as c:
+        sensors = c.subscribe(["sensor"], types=["JointState"])
+        # subscribed first: a reading either arrived already or is an event to come
+        if not c.joints() and sensors.next(max(deadline - time.monotonic(), 0.1)) is None:
+            daemon.close()
+            raise AssertionError(f"no joint readings in {timeout} s after start; log:\n"
+                                 f"{daemon.logs()}")
+    return daemon
 
 
 def start_sim(robot: Path = SO101, **kw: Any) -> SimDaemon:

@@ -64,3 +64,28 @@ def test_joints_watch_prints_live_updates(sim: Sim) -> None:
     finally:
         proc.kill()
         proc.wait()
+
+
+def bbctl(d: SimDaemon, *args: str) -> subprocess.CompletedProcess[str]:
+    """Run ``bbctl ARGS...`` against `d`; fails with its output unless it exits 0."""
+    proc = subprocess.run([sys.executable, "-m", "bbctl.cli", *args], capture_output=True,
+                          text=True, timeout=60, env=daemon_env({"BBD_SOCKET": d.socket}))
+    assert proc.returncode == 0, (args, proc.returncode, proc.stdout, proc.stderr)
+    return proc
+
+
+def test_newcomer_session_with_the_cli(sim: Sim) -> None:
+    """What the README has a newcomer type, against the simulated SO-101
+    (ten times real time): arm, move a joint by degrees, run the demo, disarm."""
+    d = sim(SO101, lockstep=False, speed=10.0)
+    bbctl(d, "arm")
+    bbctl(d, "run", "move_to", "positions.shoulder_pan=30deg", "positions.elbow_flex=0.5")
+    with d.client() as c:
+        here = positions(c)
+        assert abs(here["shoulder_pan"] - 0.5236) < 0.02 and abs(here["elbow_flex"] - 0.5) < 0.02
+        bbctl(d, "run", "demo")  # through its poses and back to the last one, all zero
+        assert all(abs(p) < 0.05 for p in positions(c).values()), positions(c)
+        bbctl(d, "disarm")
+        assert c.state().state == "disarmed"
+    status = bbctl(d, "status").stdout
+    assert "disarmed" in status

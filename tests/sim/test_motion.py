@@ -12,7 +12,8 @@ import itertools
 import math
 from collections.abc import Callable
 
-from bbd_simtest import SO101, TICKS_PER_S, SimDaemon, drive, positions, step, wait_event
+import pytest
+from bbd_simtest import LOOPS, SO101, TICKS_PER_S, SimDaemon, drive, positions, step, wait_event
 
 Sim = Callable[..., SimDaemon]
 
@@ -58,10 +59,11 @@ def test_move_to_respects_the_commanded_velocity(sim: Sim) -> None:
         assert drive(c, exec_id).ok
 
 
-def test_move_to_in_fast_mode(sim: Sim) -> None:
+@pytest.mark.parametrize("loop", LOOPS)
+def test_move_to_in_fast_mode(sim: Sim, loop: str) -> None:
     """The same as a user sees it without lockstep: physics runs by itself
     (ten times real time) and ``execute --wait`` returns once it arrived."""
-    d = sim(SO101, lockstep=False, speed=10.0)
+    d = sim(SO101, lockstep=False, speed=10.0, loop=loop)
     with d.client() as c:
         assert c.execute_wait("arm").ok
         out = c.execute_wait("move_to", {"positions": POSE}, timeout=30)
