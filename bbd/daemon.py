@@ -333,7 +333,6 @@ class Daemon:
             access=AccessPolicy(
                 operators=list(cfg.access.operators),
                 observers=list(cfg.access.observers),
-                default_group=cfg.socket_group or "bbd",
             ),
             limits=Limits(
                 max_frame=cfg.max_frame,
@@ -480,7 +479,6 @@ class Daemon:
         self.server.access = AccessPolicy(
             operators=list(cfg.access.operators),
             observers=list(cfg.access.observers),
-            default_group=cfg.socket_group or "bbd",
         )
         self.server.limits = Limits(
             max_frame=cfg.max_frame,
@@ -594,6 +592,8 @@ class _LagMeter:
             "lag_mean_ms": (self.total / self.samples * 1e3) if self.samples else 0.0,
             "lag_max_ms": self.max * 1e3,
             "samples": self.samples,
+            # live asyncio tasks: a leak (per request, per connection) shows here
+            "tasks": len(asyncio.all_tasks()),
         }
 
 

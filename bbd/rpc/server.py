@@ -170,7 +170,6 @@ class Connection(asyncio.Protocol):
         self._writable = asyncio.Event()
         self._writable.set()
         self.closed = False
-        self.eof = False
 
     # ---- asyncio.Protocol
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -204,9 +203,9 @@ class Connection(asyncio.Protocol):
             self.server._dispatch(self, body)
 
     def eof_received(self) -> bool | None:
-        # a half-closed peer still gets the answers to what it sent
-        self.eof = True
-        return True if self.tasks else None
+        # EOF on a Unix socket cannot be told from a peer that went away, and
+        # keeping a half-open connection would leak its awaits: close it
+        return None
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.closed = True
@@ -411,7 +410,9 @@ class Server:
         self.counters["requests"] += 1
         try:
             req = schema.REQUEST_DECODER.decode(body)
-        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        # RecursionError: msgpack nested deeper than the decoder's limit, which
+        # is still one bad frame, not a reason to drop the connection
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as e:
             conn.send_error(_salvage_id(body), _bad_request(body, e))
             return
         method = req.method
@@ -441,7 +442,7 @@ class Server:
             return
         try:
             params = schema.decode_params(method, req.params)
-        except (msgspec.ValidationError, msgspec.DecodeError) as e:
+        except (msgspec.ValidationError, msgspec.DecodeError, RecursionError) as e:
             conn.send_error(
                 req.id,
                 BbdError(ErrorKind.INVALID_PARAMS, f"{method}: {e}", method=method, reason=str(e)),
@@ -487,8 +488,6 @@ class Server:
             conn.send_result(req_id, result)
         finally:
             conn.in_flight -= 1
-            if conn.eof and conn.in_flight == 0:
-                conn.close()
 
     def _as_error(self, method: str, e: Exception) -> BbdError:
         if isinstance(e, BbdError):

@@ -1,0 +1,62 @@
+"""bbctl stays a thin client: it imports nothing of the daemon beyond the wire
+schema and framing, and starts fast."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bbd_itest import ROOT, Daemon, daemon_env
+
+FORBIDDEN = ["bbd.runtime", "bbd.daemon", "bbd.rpc.server", "bbd.hardware", "bbd.command",
+             "bbd.pubsub", "uvloop", "drivers", "mujoco", "serial", "dynamixel_sdk", "smbus2"]
+
+
+def _loaded(code: str) -> set[str]:
+    probe = code + "\nimport sys, json\nprint(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True,
+                         text=True, env=daemon_env(), cwd=ROOT).stdout
+    return set(json.loads(out.splitlines()[-1]))
+
+
+def test_bbctl_and_its_cli_import_none_of_the_daemon() -> None:
+    mods = _loaded("import bbctl, bbctl.cli")
+    bad = sorted(m for m in mods for f in FORBIDDEN if m == f or m.startswith(f + "."))
+    assert bad == []
+    # `import bbctl` alone is lazy: nothing until a name is used
+    assert "bbd.rpc.schema" not in _loaded("import bbctl")
+    # the CLI talks with blocking sockets: no event loop to import
+    cli = _loaded("from bbctl.cli import main; from bbctl.sync import SyncClient")
+    assert "asyncio" not in cli
+    assert {"bbd.rpc.schema", "bbd.rpc.framing"} <= cli
+
+
+def test_async_client_imports_none_of_the_daemon() -> None:
+    mods = _loaded("from bbctl.client import Client")
+    bad = sorted(m for m in mods for f in FORBIDDEN if m == f or m.startswith(f + "."))
+    assert bad == []
+
+
+def _bbctl() -> list[str]:
+    # the console script beside the interpreter (a pyenv shim would add its own bash)
+    script = Path(sys.executable).parent / "bbctl"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "bbctl.cli"]
+
+
+def test_one_bbctl_command_takes_under_100_ms_wall(shared_daemon: Daemon) -> None:
+    env = daemon_env({"BBD_SOCKET": shared_daemon.socket})
+    # as installed: bytecode cached (this sandbox sets PYTHONDONTWRITEBYTECODE)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    subprocess.run([*_bbctl(), "status"], check=True, capture_output=True, env=env)
+    walls = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        subprocess.run([*_bbctl(), "status"], check=True, capture_output=True, env=env)
+        walls.append(time.perf_counter() - t0)
+    # best of 5: the machine is shared, a scheduler hiccup is not bbctl's startup
+    print(f"bbctl status wall: best {min(walls) * 1e3:.0f} ms, all "
+          f"{[round(w * 1e3) for w in walls]} ms")
+    assert min(walls) < 0.100
