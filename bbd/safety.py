@@ -220,18 +220,20 @@ class Safety:
             return await asyncio.shield(self._disarm_task)
         if self._state is SafetyState.DISARMED and not self._arming:
             return self._state
-        self._disarm_task = asyncio.get_running_loop().create_task(
-            self._disarm(reason), name="bbd-safety-disarm")
-        return await asyncio.shield(self._disarm_task)
-
-    async def _disarm(self, reason: str) -> SafetyState:
+        # state changes now, before any other task runs: nothing may start
+        # between the request and `disarming`
         self.counters.disarms += 1
         if self._arming:
             self._arm_aborted = True
         in_error = self._state is SafetyState.ERROR
         self.reason = reason or "disarm requested"
+        self._disarm_task = asyncio.get_running_loop().create_task(
+            self._disarm(in_error), name="bbd-safety-disarm")
         if self._state is SafetyState.ARMED:
             self._set(SafetyState.DISARMING)
+        return await asyncio.shield(self._disarm_task)
+
+    async def _disarm(self, in_error: bool) -> SafetyState:
         failures = await self._run_disarm_hooks()
         self.last_failures = failures
         if failures:

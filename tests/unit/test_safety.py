@@ -252,3 +252,16 @@ def test_sync_hooks_are_accepted(arun) -> None:  # type: ignore[no-untyped-def]
         assert await s.disarm() is SafetyState.DISARMED
 
     arun(body)
+
+
+def test_disarming_is_visible_as_soon_as_disarm_is_called(arun) -> None:  # type: ignore[no-untyped-def]
+    async def body() -> None:
+        s = Safety()
+        s.register("bus", disarm=lambda: True)
+        await s.arm()
+        task = asyncio.create_task(s.disarm())
+        await asyncio.sleep(0)  # the disarm call has started, its hooks have not run
+        assert s.state is SafetyState.DISARMING
+        assert await task is SafetyState.DISARMED
+
+    arun(body)
