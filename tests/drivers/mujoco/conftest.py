@@ -12,8 +12,7 @@ from typing import Any
 
 import pytest
 
-from bbd.config import load_robot, load_robot_text
-from bbd.errors import ConfigError
+from bbd.config import load_robot
 
 ROBOTS = Path(__file__).resolve().parents[3] / "etc" / "robots"
 EXAMPLES = ("so101", "wx200", "pantilt")
@@ -24,19 +23,8 @@ def robot_file(name: str) -> Path:
 
 
 def load_example(name: str) -> Any:
-    """The example robot. While the built-in command handlers are still being
-    written, fall back to the file without its [commands] section: these tests
-    are about the topology and the physics."""
-    path = robot_file(name)
-    try:
-        return load_robot(path)
-    except ConfigError as e:
-        if not e.path.startswith("commands"):
-            raise
-    text = path.read_text()
-    head, _, rest = text.partition("# ---- commands")
-    _, _, tail = rest.partition("# ---- topology")
-    return load_robot_text(head + "# ---- topology" + tail, file=str(path), source=path)
+    """The example robot, loaded as the daemon loads it."""
+    return load_robot(robot_file(name))
 
 
 @pytest.fixture(scope="session")
