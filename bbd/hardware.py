@@ -466,7 +466,9 @@ def _emulated_bus(name: str, cfg: BusConfig, actuators: list[Actuator], workdir:
     import msgspec
 
     cls = bus_class(cfg.driver)
-    return cls(name, msgspec.structs.replace(cfg, port=port), actuators, **bus_factory_kwargs)
+    # the emulator shares this process and its GIL: give replies more slack than a real bus
+    cfg = msgspec.structs.replace(cfg, port=port, timeout_ms=max(cfg.timeout_ms, 20.0))
+    return cls(name, cfg, actuators, **bus_factory_kwargs)
 
 
 async def build_hardware(
