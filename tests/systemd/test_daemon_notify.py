@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import itertools
 import os
+import re
 import shutil
 import signal
 import socket
@@ -375,7 +376,9 @@ def test_ready_comes_with_a_bus_marked_down_when_its_adapter_is_missing(start: A
     TimeoutStartSec kills it."""
     bbd = start(robot=HERE / "robots" / "downbus.toml")
     ready = bbd.ready()
-    assert ready.fields["STATUS"] == "downbot: disarmed, down 1", ready.raw
+    # "down 1", or "starting 1" once the retry (with backoff) is under way
+    assert re.fullmatch(r"downbot: disarmed, (down|starting) 1", ready.fields["STATUS"]), \
+        ready.raw
     bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)  # handled: still fed
     with bbd.client() as c:
         assert c.state().safety == "disarmed"
