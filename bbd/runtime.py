@@ -210,6 +210,12 @@ class Runtime:
                 handler.validate(goal, self.robot)
         except BbdError as e:
             raise self._refuse(e) from None
+        except Exception as e:
+            # a bug in a handler's validate(): refuse this request, keep running
+            log.exception("%s: validate raised", name)
+            raise self._refuse(BbdError(ErrorKind.INTERNAL, f"{name}: validating the "
+                                        f"arguments failed: {type(e).__name__}: {e}",
+                                        command=name)) from None
         self._check_states(spec)
         # a few rounds: another execute may have started a command in one of
         # our cancel categories while we waited (the latest request wins)

@@ -562,3 +562,26 @@ def test_joints_come_from_the_actuation(arun, robot: Robot) -> None:  # type: ig
             assert set(rt.joints()) == {"shoulder", "elbow", "gripper"}
 
     arun(body)
+
+
+def test_a_crashing_validate_refuses_only_that_request(arun) -> None:  # type: ignore[no-untyped-def]
+    from bbd.command import Command
+    from bbd.config import load_robot_text
+
+    class BadValidate(Command):
+        @classmethod
+        def validate(cls, goal: Any, robot: Any) -> None:
+            raise ZeroDivisionError("oops")
+
+    robot = load_robot_text('name = "r"\n[commands.n]\nhandler = "bbd.commands:Noop"\n'
+                            'allowed_states = ["*"]\n')
+    robot.commands["bad"] = robot.commands["n"].__class__(
+        name="bad", handler=BadValidate, allowed_states=("disarmed",))
+
+    async def body() -> None:
+        async with started_runtime(robot) as (rt, _):
+            e = await refused(rt.execute("bad"))
+            assert e.kind is ErrorKind.INTERNAL and "ZeroDivisionError" in e.message
+            assert (await rt.wait(await rt.execute("n"))).ok
+
+    arun(body)
