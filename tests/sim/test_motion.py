@@ -43,19 +43,29 @@ def test_move_to_reaches_targets_and_holds_them(sim: Sim) -> None:
         assert (st.state, st.safety, st.executing) == ("idle", "armed", [])
 
 
-def test_move_to_respects_the_commanded_velocity(sim: Sim) -> None:
+@pytest.mark.parametrize("velocity", [1.0, None])
+def test_move_to_respects_the_velocity_limit(sim: Sim, velocity: float | None) -> None:
+    """The commanded velocity, else the joint's limit (270 deg/s on the SO-101)."""
+    vmax = velocity or math.radians(270)
+    distance = 1.5
     d = sim(SO101)
     with d.client() as c:
         assert c.execute_wait("arm").ok
-        exec_id = c.execute("move_to", {"positions": {"shoulder_pan": 1.0}, "velocity": 1.0})
+        args: dict[str, object] = {"positions": {"shoulder_pan": distance}}
+        if velocity is not None:
+            args["velocity"] = velocity
+        exec_id = c.execute("move_to", args)
         trajectory = [positions(c)["shoulder_pan"]]
-        for _ in range(30):  # 0.6 s of a 1 s move
-            step(c, 2)
+        while abs(trajectory[-1] - distance) > TOLERANCE:
+            assert len(trajectory) < 5 * TICKS_PER_S, trajectory[-5:]
+            step(c, 1)
             trajectory.append(positions(c)["shoulder_pan"])
-        speeds = [(b - a) * TICKS_PER_S / 2 for a, b in itertools.pairwise(trajectory)]
-        assert max(speeds) <= 1.0 * 1.1, speeds
-        assert 0.4 < trajectory[-1] < 0.65, trajectory  # moving, and not there yet
-        assert c.yield_(exec_id) is None
+        speeds = [(b - a) * TICKS_PER_S for a, b in itertools.pairwise(trajectory)]
+        # the servo follows its profile with a little lag and overshoot of speed
+        assert max(speeds) <= vmax * 1.1, (max(speeds), vmax)
+        assert max(speeds) >= vmax * 0.8, (max(speeds), vmax)  # and did cruise near it
+        took = (len(trajectory) - 1) / TICKS_PER_S
+        assert took >= (distance - TOLERANCE) / vmax, took  # no faster than allowed
         assert drive(c, exec_id).ok
 
 
