@@ -119,6 +119,7 @@ class Hardware:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.on_change: Callable[[], None] | None = None  # e.g. the daemon's STATUS=
         self.emulators: list[Any] = []
+        self._first_reading: dict[str, asyncio.Event] = {}
 
     # ---- lifecycle -----------------------------------------------------------------------
 
@@ -137,6 +138,7 @@ class Hardware:
         slot = self.slots[name]
         assert self._loop is not None
         bus = slot.bus
+        self._first_reading[name] = asyncio.Event()
         bus.start(
             self._loop,
             on_state=functools.partial(self._on_state, name),
@@ -151,6 +153,12 @@ class Hardware:
             if isinstance(e, TimeoutError):
                 self._on_fault(name, BusFault(name, msg, fault="timeout"))
             return False
+        # joint states exist once the bus counts as up: wait for the first reading
+        # (a lockstep simulation reads only when stepped)
+        first = self._first_reading.setdefault(name, asyncio.Event())
+        if not getattr(bus, "lockstep", False):
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(first.wait(), max(1.0, 10 * bus.period))
         slot.faulted = False
         slot.backoff = 0.5
         log.info("bus %s: up (%s, %d actuators)", name, bus.driver, len(bus.actuators))
@@ -249,6 +257,9 @@ class Hardware:
 
     def _on_state(self, bus: str, samples: dict[str, Sample], ts: float, estimated: bool) -> None:
         names = list(samples)
+        first = self._first_reading.get(bus)
+        if first is not None:
+            first.set()
         for j, s in samples.items():
             self._joints[j] = JointSample(position=s.position, velocity=s.velocity,
                                           effort=s.effort, ts=ts)
@@ -447,7 +458,9 @@ def _sim_bus(robot: Robot, sim: SimOptions) -> Bus:
     from drivers.mujoco.bus import MujocoBus
 
     simcfg = robot.simulation or SimulationConfig()
-    cfg = BusConfig(driver="mujoco", rate_hz=simcfg.rate_hz)
+    # No hardware to protect from a late tick, and a busy laptop is late often:
+    # a simulated bus counts as stalled only after half a second.
+    cfg = BusConfig(driver="mujoco", rate_hz=simcfg.rate_hz, stall_min_ms=500.0)
     source = Path(robot.source) if robot.source is not None else Path.cwd() / "robot.toml"
     return MujocoBus(
         "sim", cfg, resolve_actuators(robot),
