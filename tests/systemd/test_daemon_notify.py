@@ -383,3 +383,19 @@ def test_ready_comes_with_a_bus_marked_down_when_its_adapter_is_missing(start: A
     with bbd.client() as c:
         assert c.state().safety == "disarmed"
     assert bbd.stop() == 0
+
+
+def test_a_refused_reload_still_ends_the_reloading_state(start: Any) -> None:
+    """SIGHUP while armed is refused (reload only when disarmed), but systemd
+    must see READY=1 after RELOADING=1, or the unit stays "reloading"."""
+    bbd = start()
+    ready = bbd.ready()
+    with bbd.client() as c:
+        c.run("arm")
+        bbd.proc.send_signal(signal.SIGHUP)
+        reloading = bbd.notify.wait_for("RELOADING=1", 10, after=ready, proc=bbd.proc)
+        back = bbd.notify.wait_for("READY=1", 10, after=reloading, proc=bbd.proc)
+        assert back.fields.get("STATUS", "").startswith("notifybot: idle"), back.raw
+        assert c.state().safety == "armed"  # nothing changed under the robot
+    assert "reload refused" in bbd.logs()
+    assert bbd.stop() == 0
