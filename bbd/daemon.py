@@ -631,6 +631,10 @@ def _loop_name(loop: asyncio.AbstractEventLoop) -> str:
 
 
 def _run(coro_factory: Callable[[], Coroutine[Any, Any, int]], loop_kind: str) -> int:
+    """Run the daemon on a fresh loop. Unlike `asyncio.run`, leftovers get a
+    bounded time to finish: a handler that swallows cancellation (abandoned by
+    the runtime) must not keep a stopped daemon alive."""
+    loop: asyncio.AbstractEventLoop
     if loop_kind in ("auto", "uvloop"):
         try:
             import uvloop
@@ -638,11 +642,39 @@ def _run(coro_factory: Callable[[], Coroutine[Any, Any, int]], loop_kind: str) -
             if loop_kind == "uvloop":
                 log.error("--loop uvloop: uvloop is not installed")
                 return EXIT_USAGE
+            loop = asyncio.new_event_loop()
         else:
-            result: int = uvloop.run(coro_factory())
-            return result
-    code: int = asyncio.run(coro_factory())
+            loop = uvloop.new_event_loop()
+    else:
+        loop = asyncio.new_event_loop()
+    asyncio.set_event_loop(loop)
+    stuck = False
+    try:
+        code: int = loop.run_until_complete(coro_factory())
+        stuck = not _finish_leftovers(loop, timeout=2.0)
+    finally:
+        asyncio.set_event_loop(None)
+        if not stuck:
+            loop.close()
+    if stuck:
+        log.warning("tasks still running after shutdown (a handler ignoring cancellation); "
+                    "exiting anyway")
+        logging.shutdown()
+        os._exit(code)
     return code
+
+
+def _finish_leftovers(loop: asyncio.AbstractEventLoop, timeout: float) -> bool:
+    """Cancel what is left and wait up to `timeout`; False if something stays."""
+    tasks = [t for t in asyncio.all_tasks(loop) if not t.done()]
+    for t in tasks:
+        t.cancel()
+    if tasks:
+        _done, pending = loop.run_until_complete(asyncio.wait(tasks, timeout=timeout))
+        if pending:
+            return False
+    loop.run_until_complete(loop.shutdown_asyncgens())
+    return True
 
 
 def check_config(opts: Options) -> int:

@@ -45,3 +45,13 @@ async def chatter(goal: dict[str, Any], ctx: Context) -> Any:
         if i % 64 == 63:
             await asyncio.sleep(0)
     return n
+
+
+async def stubborn(goal: dict[str, Any], ctx: Context) -> Any:
+    """Ignore cancellation (the runtime abandons it after its grace): makes a
+    shutdown take a while, for the second-SIGINT test."""
+    while True:
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            continue
