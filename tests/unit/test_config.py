@@ -349,9 +349,6 @@ def test_home_outside_the_limits_is_an_error() -> None:
     assert e.path == "joints.j.home"
 
 
-def test_urdf_is_refused_clearly() -> None:
-    assert error('urdf = "x.urdf"\n').path == "urdf"
-
 
 # ---- daemon file
 
@@ -385,3 +382,42 @@ def test_daemon_file_is_strict(text: str, path: str) -> None:
     with pytest.raises(ConfigError) as e:
         load_daemon_config_text(text, "bbd.toml")
     assert e.value.path == path
+
+
+def test_topology_from_urdf(tmp_path: Path) -> None:
+    src = Path(__file__).parent / "robots" / "twolink.urdf"
+    (tmp_path / "twolink.urdf").write_text(src.read_text())
+    robot_file = tmp_path / "r.toml"
+    robot_file.write_text(HEAD + 'urdf = "twolink.urdf"\n')
+    r = load_robot(robot_file)
+    sh = r.topology.joints["shoulder"]
+    assert sh.type is JointType.REVOLUTE and (sh.parent, sh.child) == ("base", "upper")
+    assert sh.limit.upper == 1.9 and sh.limit.velocity == 3.14 and sh.damping == 0.1
+    assert sh.origin.xyz == (0, 0, 0.045) and sh.axis == (0, 0, 1)
+    wrist = r.topology.joints["wrist"]
+    assert wrist.type is JointType.CONTINUOUS and wrist.limit.lower is None
+    assert wrist.axis == (1.0, 0.0, 0.0)  # URDF's default
+    upper = r.topology.links["upper"]
+    assert upper.inertial is not None and upper.inertial.mass == 0.1
+    assert upper.inertial.origin.xyz == (0, 0, 0.05)
+    base = r.topology.links["base"]
+    assert base.visual is not None and base.visual.rgba == (0.5, 0.5, 0.5, 1.0)
+    tool = r.topology.links["tool"]
+    assert tool.visual is not None and tool.visual.mesh == "tool.stl"
+    assert r.topology.root == "base"
+
+
+def test_urdf_problems_are_config_errors(tmp_path: Path) -> None:
+    p = tmp_path / "r.toml"
+    p.write_text(HEAD + 'urdf = "missing.urdf"\n')
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    assert e.value.path == "urdf"
+    (tmp_path / "bad.urdf").write_text('<robot name="x"><link name="a"/>'
+                                       '<joint name="j" type="floating"><parent link="a"/>'
+                                       '<child link="a"/></joint></robot>')
+    p.write_text(HEAD + 'urdf = "bad.urdf"\n')
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    assert e.value.path == "joint.j.type"
+    assert error('urdf = "x.urdf"\n[links.a]\n').path == "urdf"
