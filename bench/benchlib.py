@@ -350,8 +350,17 @@ class RawClient(asyncio.Protocol):
         loop = asyncio.get_running_loop()
         self = cls()
         self.lost = loop.create_future()
-        await loop.create_unix_connection(lambda: self, path)
-        return self
+        deadline = time.monotonic() + 10.0
+        while True:
+            try:
+                await loop.create_unix_connection(lambda: self, path)
+                return self
+            except BlockingIOError:
+                # the listen backlog is full (a burst of connects): the kernel
+                # says EAGAIN on a non-blocking AF_UNIX connect; try again
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.001)
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -528,24 +537,27 @@ NOOP_WAIT = {"command": "noop", "wait": True}
 async def _commands_load(path: str, clients: int, depth: int, warmup: float, window: float,
                          report: Callable[[str, Any], None]) -> dict[str, Any]:
     """`clients` connections, each keeping `depth` execute+wait of the no-op
-    in flight; completions counted over `window` seconds after `warmup`."""
+    in flight; completions and their round trips (µs) over `window` seconds
+    after `warmup`."""
     conns = [await RawClient.connect(path) for _ in range(clients)]
     counting = False
-    done = [0]
+    rtts: list[float] = []
     errors: dict[str, int] = {}
     stop = False
+    clock = time.perf_counter_ns
 
     async def slot(c: RawClient) -> None:
         while not stop:
+            t0 = clock()
             m = await c.send("execute", NOOP_WAIT)
+            if counting:
+                rtts.append((clock() - t0) / 1e3)
             err = m.get("error")
             if err is not None:
                 errors[err["kind"]] = errors.get(err["kind"], 0) + 1
             elif not m["result"]["ok"]:
-                errors["outcome_" + str(m["result"]["error"]["kind"])] = errors.get(
-                    "outcome_" + str(m["result"]["error"]["kind"]), 0) + 1
-            if counting:
-                done[0] += 1
+                key = "outcome_" + str(m["result"]["error"]["kind"])
+                errors[key] = errors.get(key, 0) + 1
 
     tasks = [asyncio.ensure_future(slot(c)) for c in conns for _ in range(depth)]
     await asyncio.sleep(warmup)
@@ -555,35 +567,47 @@ async def _commands_load(path: str, clients: int, depth: int, warmup: float, win
     await asyncio.sleep(window)
     counting = False
     elapsed, cpu = time.monotonic() - t0, time.process_time() - cpu0
-    n = done[0]
     stop = True
     await asyncio.wait(tasks, timeout=5)
     for c in conns:
         c.close()
-    return {"completed": n, "seconds": elapsed, "client_cpu_s": cpu, "errors": errors}
+    d = Dist.of(rtts)
+    return {"completed": len(rtts), "seconds": elapsed, "client_cpu_s": cpu,
+            "errors": errors, "rtt_p50": d.p50, "rtt_p99": d.p99, "rtt_max": d.max}
 
 
 async def _subs_load(path: str, subs: int, max_rate: float | None, warmup: float,
-                     window: float, report: Callable[[str, Any], None]) -> dict[str, Any]:
-    """`subs` connections with one ``["sensor"]`` subscription each; events
-    (and the daemon's `dropped` counts) over `window` seconds."""
-    conns = [await RawClient.connect(path) for _ in range(subs)]
+                     window: float, report: Callable[[str, Any], None],
+                     per_conn: int = 1) -> dict[str, Any]:
+    """`subs` subscriptions to ``["sensor"]``, `per_conn` on each connection;
+    events (and the daemon's `dropped` counts) over `window` seconds, and the
+    round trips (µs) of a ``ping`` probe on a connection of its own."""
+    conns = [await RawClient.connect(path) for _ in range(math.ceil(subs / per_conn))]
     params: dict[str, Any] = {"topic": ["sensor"]}
     if max_rate:
         params["max_rate"] = max_rate
-    for c in conns:
-        await c.call("subscribe", params)
+    for i in range(subs):
+        await conns[i // per_conn].call("subscribe", params)
+    probe = await RawClient.connect(path)
     await asyncio.sleep(warmup)
     base = [(sum(c.events.values()), sum(c.event_dropped.values())) for c in conns]
     report("start", None)
     cpu0, t0 = time.process_time(), time.monotonic()
-    await asyncio.sleep(window)
+    pings: list[float] = []
+    clock = time.perf_counter_ns
+    while time.monotonic() - t0 < window:
+        p0 = clock()
+        await probe.call("ping")
+        pings.append((clock() - p0) / 1e3)
+        await asyncio.sleep(0.002)
     elapsed, cpu = time.monotonic() - t0, time.process_time() - cpu0
     got = [sum(c.events.values()) - b[0] for c, b in zip(conns, base, strict=True)]
     dropped = [sum(c.event_dropped.values()) - b[1] for c, b in zip(conns, base, strict=True)]
-    for c in conns:
+    for c in [*conns, probe]:
         c.close()
-    return {"events": got, "dropped": dropped, "seconds": elapsed, "client_cpu_s": cpu}
+    d = Dist.of(pings)
+    return {"events": got, "dropped": dropped, "seconds": elapsed, "client_cpu_s": cpu,
+            "ping_p50": d.p50, "ping_p99": d.p99, "ping_max": d.max}
 
 
 def _worker(kind: str, loop: str, kwargs: dict[str, Any], conn: Any) -> None:
@@ -593,8 +617,9 @@ def _worker(kind: str, loop: str, kwargs: dict[str, Any], conn: Any) -> None:
     def report(tag: str, value: Any) -> None:
         conn.send((tag, value))
 
-    fn: Callable[..., Coroutine[Any, Any, dict[str, Any]]] = {
-        "commands": _commands_load, "subs": _subs_load}[kind]
+    loads: dict[str, Callable[..., Coroutine[Any, Any, dict[str, Any]]]] = {
+        "commands": _commands_load, "subs": _subs_load}
+    fn = loads[kind]
     try:
         result = run(fn(report=report, **kwargs), loop)
         conn.send(("result", result))
