@@ -14,8 +14,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bbd_simtest import SimDaemon, spawn_sim, wait_ready
 
-if importlib.util.find_spec("mujoco") is None:  # pragma: no cover - the CI image has it
-    pytest.skip("mujoco is not installed (pip install 'bbd[sim]')", allow_module_level=True)
+_NO_MUJOCO = importlib.util.find_spec("mujoco") is None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # the daemon's --sim needs MuJoCo; without it these tests cannot mean anything
+    if not _NO_MUJOCO:
+        return
+    here = Path(__file__).resolve().parent  # pragma: no cover - the CI image has it
+    skip = pytest.mark.skip(reason="mujoco is not installed (pip install 'bbd[sim]')")
+    for item in items:
+        if here in Path(str(item.fspath)).resolve().parents:
+            item.add_marker(skip)
 
 
 @pytest.fixture
