@@ -87,12 +87,14 @@ def _short(value: Any, width: int = 60) -> str:
 
 
 def table(rows: Sequence[Sequence[Any]], headers: Sequence[str] | None = None) -> str:
-    """Aligned columns; numbers right-aligned.
+    """Aligned columns, numbers right-aligned; "" when there are no rows.
 
     Example::
 
         print(table([["j1", 0.5]], ["joint", "position"]))
     """
+    if not rows:
+        return ""
     cells = [[_cell(c) for c in r] for r in rows]
     all_rows = ([list(headers)] if headers else []) + cells
     if not all_rows:
