@@ -220,10 +220,16 @@ class Connection(asyncio.Protocol):
         self.server._disconnected(self)
 
     def pause_writing(self) -> None:
+        # the peer is not reading: stop reading its requests too, so answers
+        # cannot pile up in memory (its events drop into its bounded queue)
         self._writable.clear()
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.pause_reading()
 
     def resume_writing(self) -> None:
         self._writable.set()
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.resume_reading()
 
     # ---- sending
     async def writable(self) -> None:

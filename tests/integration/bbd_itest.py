@@ -100,6 +100,9 @@ def start_daemon(
     timeout: float = 20.0,
     directory: Path | None = None,
     socket_name: str = "bbd.sock",
+    watchdog_usec: int | None = None,
+    wrapper: list[str] | None = None,
+    pass_fds: tuple[int, ...] = (),
 ) -> Daemon:
     """Start `python -m bbd` and wait for READY=1 (or its exit).
 
@@ -107,17 +110,18 @@ def start_daemon(
     """
     d = directory or Path(tempfile.mkdtemp(prefix="bbd-", dir="/tmp"))
     sock = str(d / socket_name)
-    cmd = [sys.executable, "-m", "bbd", "--robot", str(robot), "--socket", sock,
-           "--loop", loop, "--log-level", "debug", *args]
+    cmd = [*(wrapper or []), sys.executable, "-m", "bbd", "--robot", str(robot),
+           "--socket", sock, "--loop", loop, "--log-level", "debug", *args]
     if config is not None:
         cfg = d / "bbd.toml"
         cfg.write_text(textwrap.dedent(config).replace("{dir}", str(d)))
         cmd += ["--config", str(cfg)]
     nl = NotifyListener(abstract=True)
     log_path = d / "bbd.log"
-    env = daemon_env(nl.env())
+    env = daemon_env(nl.env(watchdog_usec=watchdog_usec))
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=d)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=d,
+                                pass_fds=pass_fds)
     daemon = Daemon(proc, d, sock, nl, log_path, env=env)
     if wait:
         daemon.ready = wait_ready(daemon, timeout)

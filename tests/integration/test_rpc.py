@@ -328,6 +328,36 @@ def test_unsubscribe_stops_events(c: SyncClient) -> None:
     assert sub.next(timeout=0.2) is None
 
 
+def test_a_client_that_never_reads_is_throttled_not_buffered(d: Daemon, c: SyncClient) -> None:
+    import select
+
+    raw = RawConn(d.socket)
+    try:
+        raw.sock.setblocking(False)
+        frame = encode_frame(_msg(1, "state"))
+        sent, cap = 0, 100_000
+        pending = b""
+        # send whenever the socket takes more; a daemon that keeps reading
+        # requests it cannot deliver answers to (buffering them) takes all of them
+        while sent < cap:
+            _, writable, _ = select.select([], [raw.sock], [], 0.5)
+            if not writable:
+                break  # stalled: the daemon stopped reading us
+            if not pending:
+                pending = frame * 64
+            try:
+                n = raw.sock.send(pending)
+            except BlockingIOError:
+                continue
+            pending = pending[n:]
+            sent += n // len(frame)
+        assert sent < cap, "the daemon kept reading requests whose answers nobody reads"
+        _still_fine(d)
+        c.ping()
+    finally:
+        raw.close()
+
+
 # --------------------------------------------------------------------------- disconnects
 
 

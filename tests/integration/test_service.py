@@ -1,0 +1,84 @@
+"""The daemon under a service manager's conventions: the watchdog, socket
+activation, and `--sim` with real hardware plumbing (MuJoCo)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pytest
+from bbd_itest import ROOT, Daemon
+
+from bbctl.base import RpcError
+
+
+def test_watchdog_is_fed_from_the_loop(daemon_factory: Any) -> None:
+    d: Daemon = daemon_factory(watchdog_usec=200_000)
+    assert d.ready is not None
+    # three pings in a row, each after the last: the loop's timer keeps going
+    last = d.ready
+    for _ in range(3):
+        last = d.notify.wait_for("WATCHDOG=1", timeout=2, after=last)
+        assert last.pid == d.proc.pid
+
+
+ACTIVATE = (
+    "import os, sys; os.dup2(int(sys.argv[1]), 3); os.environ['LISTEN_FDS'] = '1'; "
+    "os.environ['LISTEN_PID'] = str(os.getpid()); os.execv(sys.argv[2], sys.argv[2:])"
+)
+
+
+def test_socket_activation_uses_the_passed_socket(daemon_factory: Any) -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="bbd-", dir="/tmp"))
+    path = str(tmp / "activated.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen(8)
+    fd = listener.fileno()
+    # the "service manager" keeps the socket; the daemon gets it as fd 3
+    d: Daemon = daemon_factory(
+        directory=tmp, socket_name="unused.sock", pass_fds=(fd,),
+        wrapper=[sys.executable, "-c", ACTIVATE, str(fd)],
+    )
+    listener.close()
+    assert not os.path.exists(tmp / "unused.sock")
+    from bbctl.sync import SyncClient
+
+    with SyncClient(path) as c:
+        assert c.hello().robot == "itest"
+    assert "listening on the socket passed by systemd" in d.logs()
+    assert d.stop() == 0
+    # the socket belongs to the socket unit: the daemon leaves it in place
+    assert os.path.exists(path)
+
+
+def _has_mujoco() -> bool:
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _has_mujoco(), reason="mujoco is not installed")
+def test_sim_lockstep_runs_the_example_robot(daemon_factory: Any) -> None:
+    d: Daemon = daemon_factory(robot=ROOT / "etc" / "robots" / "so101.toml",
+                               args=("--sim-lockstep",))
+    with d.client() as c:
+        info = c.info()
+        assert info.robot == "so101" and info.simulation == "mujoco lockstep"
+        joints = c.joints()
+        assert "shoulder_pan" in joints
+        assert c.execute_wait("arm").ok
+        step = c.call("sim.step", {"ticks": 5})
+        assert step["ticks"] == 5
+        assert "hardware" in c.stats()
+        with pytest.raises(RpcError) as e:
+            c.call("bus.scan", {"bus": "sim"})  # refused while armed
+        assert e.value.kind in ("not_allowed", "invalid_params")
+        assert c.disarm("test") == "disarmed"
+    assert d.stop() == 0
