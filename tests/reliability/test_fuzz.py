@@ -215,9 +215,10 @@ def _expected_ids(body: bytes) -> int | str | None:
     return req.id
 
 
-async def _dispatch_all(bodies: list[bytes], chunk: int) -> tuple[list[Any], Runtime]:
+async def _dispatch_all(bodies: list[bytes], chunk: int) -> list[Any]:
     runtime = Runtime(ROBOT, result_ttl=5.0, cancel_grace=0.05)
     await runtime.start()
+    own_subscribers = runtime.pubsub.stats()["subscribers"]
     server = Server(runtime, limits=Limits(max_in_flight=1000))
     conn = Connection(server)
     transport = _Transport()
@@ -232,17 +233,21 @@ async def _dispatch_all(bodies: list[bytes], chunk: int) -> tuple[list[Any], Run
         await asyncio.sleep(0.01)
         assert asyncio.get_running_loop().time() < deadline, "requests never answered"
     conn.connection_lost(None)
+    await asyncio.sleep(0)  # the cancelled forwarders run their last step
+    # nothing outlives the connection: no subscription, no running command
+    assert runtime.pubsub.stats()["subscribers"] == own_subscribers
+    assert runtime.stats()["running"] == 0
     await runtime.shutdown()
     dec = FrameDecoder(1 << 26)
     out = [schema.ANY_DECODER.decode(f) for f in dec.feed(bytes(transport.out))]
     assert not dec.in_frame
-    return out, runtime
+    return out
 
 
 @given(bodies=frames, chunk=st.integers(1, 64))
 def test_every_frame_gets_exactly_one_answer_and_nothing_is_internal(
         bodies: list[bytes], chunk: int) -> None:
-    out, runtime = asyncio.run(_dispatch_all(bodies, chunk))
+    out = asyncio.run(_dispatch_all(bodies, chunk))
     answers = [m for m in out if "event" not in m]
     assert len(answers) == len(bodies), (bodies, answers)
     # nesting near the recursion limit: how deep the decoder gets depends on
@@ -260,9 +265,6 @@ def test_every_frame_gets_exactly_one_answer_and_nothing_is_internal(
             err = m["error"]
             assert err["kind"] != "internal", m
             assert isinstance(err["message"], str) and isinstance(err["data"], dict)
-    # nothing outlives the connection: no subscription, no running command
-    assert runtime.pubsub.stats().get("subscriptions", 0) == 0
-    assert runtime.stats()["running"] == 0
 
 
 @given(bodies=frames)
