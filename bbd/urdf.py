@@ -1,0 +1,625 @@
+"""URDF import and export of a robot's topology.
+
+Export writes a standard URDF (links, joints, limits, origins, axes,
+inertials, box/cylinder/sphere/mesh shapes, materials from ``rgba``,
+dynamics); import reads one back into a `bbd.robot.Topology`, so a user can
+start from an arm's published URDF (``urdf = "arm.urdf"`` in the robot file).
+Only ``xml.etree`` is used: nothing is fetched, no ``package://`` is resolved.
+
+Example::
+
+    text = topology_to_urdf("so101", robot.topology)
+    topology = urdf_to_topology(text, file="so101.urdf")
+    topology = urdf_to_topology(Path("arm.urdf"))        # a path is read
+
+Conventions (documented in docs, relied on by the round trip):
+
+- URDF requires ``effort`` and ``velocity`` on every ``<limit>``. A robot
+  file never has a zero limit (it refuses it), so an unset limit is written
+  as ``0`` and a ``0`` read back means "not limited" (``None``), the common
+  reading of ``velocity="0"`` in published files.
+- A revolute joint with neither bound is written as ``continuous`` (the same
+  motion; URDF's revolute would read the missing bounds as 0 and lock it).
+  A revolute or prismatic joint with only one bound cannot be written: that
+  is a `ConfigError` naming the joint.
+- On import, a revolute or prismatic ``<limit>`` must give both ``lower`` and
+  ``upper`` (URDF's default of 0 for a missing one locks the joint: almost
+  always a mistake), and those joints must have a ``<limit>`` (as urdfdom
+  requires). Continuous joints keep velocity and effort, never bounds.
+- A link holds one visual and one collision shape here; a URDF link with
+  several keeps the first of each (the rest are listed in `UrdfRobot.notes`).
+
+What URDF cannot carry (and the round trip leaves out): `NOT_CARRIED`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bbd.errors import ConfigError
+from bbd.robot import (
+    Geometry,
+    GeometryKind,
+    Inertial,
+    Joint,
+    JointType,
+    Limits,
+    Link,
+    Origin,
+    Topology,
+)
+
+log = logging.getLogger("bbd.urdf")
+
+#: Fields of the topology that a URDF has no place for. They are lost by an
+#: export and come back as their defaults on import.
+NOT_CARRIED: Mapping[str, str] = {
+    "Joint.home": "the Home command's rest position (a bbd notion, not URDF's)",
+    "Joint.limit lower/upper of a continuous joint": "URDF ignores bounds on continuous joints",
+    "Geometry.rgba of a collision shape": "URDF materials belong to visuals only",
+    "a revolute joint with neither bound": "written as continuous (the same motion)",
+}
+
+#: Joint types URDF has and the topology cannot hold (a robot here is a tree
+#: of 1-DOF joints).
+UNSUPPORTED_JOINT_TYPES = frozenset({"floating", "planar"})
+
+_XACRO_NS = "{http://www.ros.org/wiki/xacro}"
+_INERTIA_KEYS = ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")
+_SHAPE_SIZES: Mapping[GeometryKind, tuple[str, ...]] = {
+    GeometryKind.BOX: ("size",),
+    GeometryKind.CYLINDER: ("radius", "length"),
+    GeometryKind.SPHERE: ("radius",),
+}
+
+
+@dataclass(frozen=True)
+class UrdfRobot:
+    """A parsed URDF: the robot's name, its topology, and what was left out.
+
+    Example::
+
+        doc = load_urdf(Path("arm.urdf"))
+        doc.name, list(doc.topology.joints), doc.notes
+    """
+
+    name: str
+    topology: Topology
+    #: human-readable notes on what the topology could not keep
+    #: (extra visuals, transmissions, mimic joints, ...)
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+# ---- export ----------------------------------------------------------------------------------
+
+
+def _num(v: float) -> str:
+    # repr() is the shortest text that reads back to the same float: the round
+    # trip is exact, not merely close.
+    text = repr(float(v))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def _nums(values: tuple[float, ...] | list[float]) -> str:
+    return " ".join(_num(v) for v in values)
+
+
+def _origin_el(parent: ET.Element, origin: Origin, *, always: bool = False) -> None:
+    if always or origin != Origin():
+        ET.SubElement(parent, "origin", xyz=_nums(origin.xyz), rpy=_nums(origin.rpy))
+
+
+def _shape_el(parent: ET.Element, geo: Geometry, where: str, file: str) -> None:
+    geometry = ET.SubElement(parent, "geometry")
+    if geo.kind is GeometryKind.MESH:
+        if not geo.mesh:
+            raise ConfigError(file, where + ".mesh", "a mesh shape needs a mesh file")
+        el = ET.SubElement(geometry, "mesh", filename=geo.mesh)
+        if geo.size:
+            if len(geo.size) != 3:
+                raise ConfigError(file, where + ".size",
+                                  f"a mesh scale needs 3 numbers, got {len(geo.size)}")
+            el.set("scale", _nums(geo.size))
+        return
+    keys = _SHAPE_SIZES[geo.kind]
+    needed = 3 if geo.kind is GeometryKind.BOX else len(keys)
+    if len(geo.size) != needed:
+        raise ConfigError(file, where + ".size",
+                          f"a {geo.kind.value} needs {needed} sizes, got {len(geo.size)}")
+    el = ET.SubElement(geometry, geo.kind.value)
+    if geo.kind is GeometryKind.BOX:
+        el.set("size", _nums(geo.size))
+    else:
+        for key, value in zip(keys, geo.size, strict=True):
+            el.set(key, _num(value))
+
+
+class _Materials:
+    """Named top-level materials, one per distinct rgba, in order of first use."""
+
+    def __init__(self) -> None:
+        self.names: dict[tuple[float, float, float, float], str] = {}
+
+    def name_for(self, rgba: tuple[float, float, float, float]) -> str:
+        if rgba not in self.names:
+            self.names[rgba] = f"color_{len(self.names)}"
+        return self.names[rgba]
+
+
+def _limit_el(parent: ET.Element, joint: Joint, urdf_type: str, file: str) -> None:
+    lim = joint.limit
+    where = f"joints.{joint.name}.limit"
+    bounded = urdf_type in (JointType.REVOLUTE.value, JointType.PRISMATIC.value)
+    if bounded and (lim.lower is None or lim.upper is None):
+        raise ConfigError(file, where, f"a {joint.type.value} joint in URDF needs both lower and "
+                          f"upper; this one has lower={lim.lower}, upper={lim.upper} (give both, "
+                          "or make a revolute joint without bounds continuous)")
+    if not bounded and lim == Limits():
+        return
+    el = ET.SubElement(parent, "limit")
+    if urdf_type != JointType.CONTINUOUS.value:
+        if lim.lower is not None:
+            el.set("lower", _num(lim.lower))
+        if lim.upper is not None:
+            el.set("upper", _num(lim.upper))
+    # URDF requires both; 0 stands for "not limited" (a robot file refuses 0)
+    el.set("effort", _num(lim.effort) if lim.effort is not None else "0")
+    el.set("velocity", _num(lim.velocity) if lim.velocity is not None else "0")
+
+
+def topology_to_urdf(robot_name: str, topology: Topology, *, file: str = "<topology>") -> str:
+    """A standard URDF document of the topology (text, ends with a newline).
+
+    Links and joints keep the topology's order. Raises `ConfigError` (with the
+    robot file's key path, ``joints.<name>.limit``) for what URDF cannot say:
+    a revolute or prismatic joint bounded on one side only.
+
+    Example::
+
+        Path("so101.urdf").write_text(topology_to_urdf("so101", robot.topology))
+    """
+    root = ET.Element("robot", name=robot_name)
+    materials = _Materials()
+    link_els: list[ET.Element] = []
+    for link in topology.links.values():
+        el = ET.Element("link", name=link.name)
+        if link.inertial is not None:
+            ie = ET.SubElement(el, "inertial")
+            _origin_el(ie, link.inertial.origin, always=True)
+            ET.SubElement(ie, "mass", value=_num(link.inertial.mass))
+            ET.SubElement(ie, "inertia", {k: _num(v) for k, v in
+                                          zip(_INERTIA_KEYS, link.inertial.inertia, strict=True)})
+        for tag, geo in (("visual", link.visual), ("collision", link.collision)):
+            if geo is None:
+                continue
+            ge = ET.SubElement(el, tag)
+            _origin_el(ge, geo.origin)
+            _shape_el(ge, geo, f"links.{link.name}.{tag}", file)
+            if tag == "visual" and geo.rgba is not None:
+                ET.SubElement(ge, "material", name=materials.name_for(geo.rgba))
+        link_els.append(el)
+    # URDF lets materials be declared anywhere at top level; first is clearest
+    for rgba, name in materials.names.items():
+        me = ET.SubElement(root, "material", name=name)
+        ET.SubElement(me, "color", rgba=_nums(rgba))
+    root.extend(link_els)
+    for joint in topology.joints.values():
+        urdf_type = joint.type.value
+        if (joint.type is JointType.REVOLUTE and joint.limit.lower is None
+                and joint.limit.upper is None):
+            urdf_type = JointType.CONTINUOUS.value
+        je = ET.SubElement(root, "joint", name=joint.name, type=urdf_type)
+        ET.SubElement(je, "parent", link=joint.parent)
+        ET.SubElement(je, "child", link=joint.child)
+        _origin_el(je, joint.origin, always=True)
+        ET.SubElement(je, "axis", xyz=_nums(joint.axis))
+        _limit_el(je, joint, urdf_type, file)
+        if joint.damping or joint.friction:
+            ET.SubElement(je, "dynamics", damping=_num(joint.damping),
+                          friction=_num(joint.friction))
+    ET.indent(root)
+    return ('<?xml version="1.0"?>\n'
+            # (no names in the comment: a comment may not contain "--")
+            "<!-- written by bbd from a robot file -->\n"
+            + ET.tostring(root, encoding="unicode") + "\n")
+
+
+def robot_to_urdf(robot: Any) -> str:
+    """`topology_to_urdf` of a loaded robot (`bbd.config.load_robot`): what
+    ``bbd --export-urdf FILE`` writes.
+
+    Example::
+
+        Path("so101.urdf").write_text(robot_to_urdf(load_robot("so101.toml")))
+    """
+    file = str(robot.source) if getattr(robot, "source", None) else "<robot>"
+    return topology_to_urdf(robot.name, robot.topology, file=file)
+
+
+# ---- import ----------------------------------------------------------------------------------
+
+
+class _Reader:
+    """Reads one URDF document; every error names the file and the element path."""
+
+    def __init__(self, file: str, mesh_from: Path | None, mesh_to: Path | None) -> None:
+        self.file = file
+        self.mesh_from = mesh_from
+        self.mesh_to = mesh_to
+        self.notes: list[str] = []
+
+    def err(self, where: str, message: str) -> ConfigError:
+        return ConfigError(self.file, where, message)
+
+    # -- attributes
+    def text(self, el: ET.Element, key: str, where: str) -> str:
+        value = el.get(key)
+        if not value:
+            raise self.err(where, f"missing {key!r}")
+        return value
+
+    def floats(self, el: ET.Element, key: str, n: int, where: str,
+               default: tuple[float, ...] | None = None) -> tuple[float, ...]:
+        raw = el.get(key)
+        if raw is None:
+            if default is None:
+                raise self.err(where, f"missing {key!r}")
+            return default
+        parts = raw.split()
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != n or not all(math.isfinite(v) for v in values):
+            what = "a number" if n == 1 else f"{n} numbers"
+            raise self.err(where, f"{key!r} must be {what}, got {raw!r}")
+        return values
+
+    def number(self, el: ET.Element, key: str, where: str,
+               default: float | None = None) -> float:
+        return self.floats(el, key, 1, where, None if default is None else (default,))[0]
+
+    def optional(self, el: ET.Element, key: str, where: str) -> float | None:
+        return None if el.get(key) is None else self.number(el, key, where)
+
+    def origin(self, parent: ET.Element, where: str) -> Origin:
+        el = parent.find("origin")
+        if el is None:
+            return Origin()
+        w = where + "/origin"
+        x, y, z = self.floats(el, "xyz", 3, w, (0.0, 0.0, 0.0))
+        r, p, yaw = self.floats(el, "rpy", 3, w, (0.0, 0.0, 0.0))
+        return Origin((x, y, z), (r, p, yaw))
+
+    # -- elements
+    def named(self, root: ET.Element, tag: str) -> Iterator[tuple[str, str, ET.Element]]:
+        seen: set[str] = set()
+        for i, el in enumerate(root.findall(tag), start=1):
+            name = el.get("name")
+            if not name:
+                raise self.err(f"robot/{tag}[#{i}]", "missing 'name'")
+            where = f"robot/{tag}[{name}]"
+            if name in seen:
+                raise self.err(where, f"duplicate {tag} name {name!r}")
+            seen.add(name)
+            yield name, where, el
+
+    def materials(self, root: ET.Element) -> dict[str, tuple[float, float, float, float] | None]:
+        out: dict[str, tuple[float, float, float, float] | None] = {}
+        for name, where, el in self.named(root, "material"):
+            out[name] = self.color(el, where)
+        return out
+
+    def color(self, material: ET.Element, where: str) -> tuple[float, float, float, float] | None:
+        color = material.find("color")
+        if color is None:
+            return None  # a texture-only material: no colour to keep
+        r, g, b, a = self.floats(color, "rgba", 4, where + "/color")
+        return (r, g, b, a)
+
+    def inertial(self, link: ET.Element, where: str) -> Inertial | None:
+        el = link.find("inertial")
+        if el is None:
+            return None
+        w = where + "/inertial"
+        mass_el = el.find("mass")
+        if mass_el is None:
+            raise self.err(w, "missing <mass>")
+        mass = self.number(mass_el, "value", w + "/mass")
+        if mass < 0:
+            raise self.err(w + "/mass", f"mass must not be negative, got {mass}")
+        inertia_el = el.find("inertia")
+        if inertia_el is None:
+            raise self.err(w, "missing <inertia>")
+        i = [self.number(inertia_el, k, w + "/inertia") for k in _INERTIA_KEYS]
+        return Inertial(mass=mass, origin=self.origin(el, w),
+                        inertia=(i[0], i[1], i[2], i[3], i[4], i[5]))
+
+    def mesh_path(self, filename: str) -> str:
+        if filename.startswith("file://"):
+            filename = filename[len("file://"):]
+        if "://" in filename or os.path.isabs(filename) or self.mesh_from is None:
+            return filename  # package:// and friends are kept as written
+        if self.mesh_to is None or self.mesh_to == self.mesh_from:
+            return filename
+        # relative to the URDF's folder in the file; relative to the robot
+        # file's folder in the topology (where the MJCF generator looks)
+        return os.path.relpath(self.mesh_from / filename, self.mesh_to)
+
+    def geometry(self, el: ET.Element, where: str,
+                 materials: Mapping[str, tuple[float, float, float, float] | None]) -> Geometry:
+        geometry = el.find("geometry")
+        if geometry is None:
+            raise self.err(where, "missing <geometry>")
+        shapes = list(geometry)
+        if len(shapes) != 1:
+            raise self.err(where + "/geometry", "expected exactly one of box, cylinder, sphere "
+                           f"or mesh, got {len(shapes)} elements")
+        shape = shapes[0]
+        w = f"{where}/geometry/{shape.tag}"
+        try:
+            kind = GeometryKind(shape.tag)
+        except ValueError:
+            raise self.err(w, f"unsupported geometry <{shape.tag}>; expected box, cylinder, "
+                           "sphere or mesh") from None
+        mesh: str | None = None
+        size: tuple[float, ...]
+        if kind is GeometryKind.MESH:
+            mesh = self.mesh_path(self.text(shape, "filename", w))
+            size = self.floats(shape, "scale", 3, w, ())
+        elif kind is GeometryKind.BOX:
+            size = self.floats(shape, "size", 3, w)
+        else:
+            size = tuple(self.number(shape, key, w) for key in _SHAPE_SIZES[kind])
+        if kind is not GeometryKind.MESH and any(s <= 0 for s in size):
+            raise self.err(w, f"sizes must be positive, got {_nums(size)}")
+        rgba = None
+        mat = el.find("material")
+        if mat is not None:
+            rgba = self.color(mat, where + "/material")
+            name = mat.get("name")
+            if rgba is None and name:
+                if name not in materials:
+                    self.notes.append(f"{where}/material: material {name!r} is not defined "
+                                      "in this file; no colour kept")
+                rgba = materials.get(name)
+        return Geometry(kind=kind, size=size, mesh=mesh, origin=self.origin(el, where),
+                        rgba=rgba)
+
+    def shape(self, link: ET.Element, tag: str, where: str,
+              materials: Mapping[str, tuple[float, float, float, float] | None]
+              ) -> Geometry | None:
+        els = link.findall(tag)
+        if not els:
+            return None
+        if len(els) > 1:
+            self.notes.append(f"{where}: {len(els)} <{tag}> elements; kept the first")
+        return self.geometry(els[0], f"{where}/{tag}", materials)
+
+    def link(self, name: str, where: str, el: ET.Element,
+             materials: Mapping[str, tuple[float, float, float, float] | None]) -> Link:
+        return Link(name=name, inertial=self.inertial(el, where),
+                    visual=self.shape(el, "visual", where, materials),
+                    collision=self.shape(el, "collision", where, materials))
+
+    def joint(self, name: str, where: str, el: ET.Element, links: Mapping[str, Link]) -> Joint:
+        jtype = self.text(el, "type", where)
+        if jtype in UNSUPPORTED_JOINT_TYPES:
+            raise self.err(where, f"joint type {jtype!r} is not supported (a bbd robot is a "
+                           "tree of 1-DOF joints); expected revolute, continuous, prismatic "
+                           "or fixed")
+        try:
+            kind = JointType(jtype)
+        except ValueError:
+            raise self.err(where, f"unknown joint type {jtype!r}; expected revolute, "
+                           "continuous, prismatic or fixed") from None
+        ends: dict[str, str] = {}
+        for key in ("parent", "child"):
+            end = el.find(key)
+            if end is None:
+                raise self.err(where, f"missing <{key}>")
+            ref = self.text(end, "link", f"{where}/{key}")
+            if ref not in links:
+                raise self.err(f"{where}/{key}", f"unknown link {ref!r}")
+            ends[key] = ref
+        if ends["parent"] == ends["child"]:
+            raise self.err(f"{where}/child", "a joint cannot connect a link to itself")
+        axis_el = el.find("axis")
+        # URDF's default axis is x
+        axis = (1.0, 0.0, 0.0) if axis_el is None else \
+            self.floats(axis_el, "xyz", 3, where + "/axis", (1.0, 0.0, 0.0))
+        norm = math.sqrt(sum(a * a for a in axis))
+        if norm == 0 and kind is not JointType.FIXED:
+            raise self.err(where + "/axis", "the axis must not be zero")
+        if norm > 0:
+            axis = tuple(a / norm for a in axis)
+        dyn = el.find("dynamics")
+        damping = friction = 0.0
+        if dyn is not None:
+            damping = self.number(dyn, "damping", where + "/dynamics", 0.0)
+            friction = self.number(dyn, "friction", where + "/dynamics", 0.0)
+        for tag in ("mimic", "calibration", "safety_controller"):
+            if el.find(tag) is not None:
+                self.notes.append(f"{where}/{tag}: not kept")
+        return Joint(name=name, type=kind, parent=ends["parent"], child=ends["child"],
+                     origin=self.origin(el, where), axis=(axis[0], axis[1], axis[2]),
+                     limit=self.limits(el, kind, where), damping=damping, friction=friction)
+
+    def limits(self, joint: ET.Element, kind: JointType, where: str) -> Limits:
+        el = joint.find("limit")
+        bounded = kind in (JointType.REVOLUTE, JointType.PRISMATIC)
+        if el is None:
+            if bounded:
+                raise self.err(where, f"a {kind.value} joint needs a <limit> (lower, upper, "
+                               "effort, velocity)")
+            return Limits()
+        w = where + "/limit"
+        lower, upper = self.optional(el, "lower", w), self.optional(el, "upper", w)
+        if bounded:
+            for key, value in (("lower", lower), ("upper", upper)):
+                if value is None:
+                    raise self.err(w, f"missing {key!r} (URDF would read 0 and lock the joint; "
+                                   "give both bounds, or use type=\"continuous\")")
+        if kind is JointType.CONTINUOUS:
+            lower = upper = None
+        if lower is not None and upper is not None and lower > upper:
+            raise self.err(w, f"lower ({lower}) is above upper ({upper})")
+        rates: dict[str, float | None] = {}
+        for key in ("velocity", "effort"):
+            value = self.optional(el, key, w)
+            if value is not None and value < 0:
+                raise self.err(w, f"{key!r} must not be negative, got {value}")
+            rates[key] = value or None  # 0 = not limited (see the module doc)
+        return Limits(lower=lower, upper=upper, velocity=rates["velocity"],
+                      effort=rates["effort"])
+
+    def tree(self, links: Mapping[str, Link], joints: Mapping[str, Joint]) -> None:
+        parent_of: dict[str, str] = {}
+        for j in joints.values():
+            if j.child in parent_of:
+                raise self.err(f"robot/joint[{j.name}]/child", f"link {j.child!r} already has "
+                               f"a parent joint {parent_of[j.child]!r}; a URDF is a tree")
+            parent_of[j.child] = j.name
+        roots = [name for name in links if name not in parent_of]
+        if len(roots) != 1:
+            raise self.err("robot", "expected exactly one root link (a link that is no "
+                           f"joint's child); found {len(roots)}: "
+                           + (", ".join(roots) or "none (a cycle)"))
+        reached = {roots[0]}
+        frontier = [roots[0]]
+        while frontier:
+            link = frontier.pop()
+            for j in joints.values():
+                if j.parent == link and j.child not in reached:
+                    reached.add(j.child)
+                    frontier.append(j.child)
+        unreached = [n for n in links if n not in reached]
+        if unreached:
+            raise self.err("robot", "links not connected to the root (a cycle?): "
+                           + ", ".join(unreached))
+
+    def document(self, text: str) -> UrdfRobot:
+        try:
+            root = ET.fromstring(text)
+        except ET.ParseError as e:
+            raise self.err("", f"not valid XML: {e}") from None
+        if root.tag != "robot":
+            raise self.err("", f"expected a <robot> element at the top, got <{root.tag}>")
+        if any(el.tag.startswith(_XACRO_NS) for el in root.iter()):
+            raise self.err("robot", "this is a xacro file (it has xacro: elements); "
+                           "expand it first: xacro arm.urdf.xacro > arm.urdf")
+        name = self.text(root, "name", "robot")
+        materials = self.materials(root)
+        links = {n: self.link(n, w, el, materials) for n, w, el in self.named(root, "link")}
+        if not links:
+            raise self.err("robot", "no <link> elements")
+        joints = {n: self.joint(n, w, el, links) for n, w, el in self.named(root, "joint")}
+        self.tree(links, joints)
+        for tag in ("transmission", "gazebo"):
+            count = len(root.findall(tag))
+            if count:
+                self.notes.append(f"robot/{tag}: {count} element(s) not kept")
+        return UrdfRobot(name=name, topology=Topology(links=links, joints=joints),
+                         notes=tuple(self.notes))
+
+
+def _is_text(source: str | Path) -> bool:
+    return isinstance(source, str) and source.lstrip().startswith("<")
+
+
+def load_urdf(source: str | Path, *, file: str | None = None,
+              relative_to: Path | None = None) -> UrdfRobot:
+    """Parse a URDF: `source` is its text (a str starting with ``<``) or a path.
+
+    `file` names it in errors (default: the path, or ``<urdf>``). With a path
+    and `relative_to` (the robot file's folder), relative mesh filenames are
+    re-expressed relative to `relative_to`, so the topology's meshes resolve
+    where `bbd.robot.Robot.resolve_path` looks. Problems are `ConfigError`
+    with an element path: ``robot/joint[shoulder_pan]/limit: missing 'upper'``.
+
+    Example::
+
+        doc = load_urdf(Path("arm/arm.urdf"), relative_to=Path("."))
+        doc.topology.joints["shoulder_pan"].limit.upper
+    """
+    mesh_from: Path | None = None
+    if _is_text(source):
+        text = str(source)
+        name = file or "<urdf>"
+    else:
+        path = Path(source)
+        name = file or str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(name, "", f"not UTF-8 text: {e}") from None
+        mesh_from = path.resolve().parent
+    mesh_to = relative_to.resolve() if relative_to is not None else None
+    doc = _Reader(name, mesh_from, mesh_to).document(text)
+    for note in doc.notes:
+        log.info("%s: %s", name, note)
+    return doc
+
+
+def urdf_to_topology(source: str | Path, *, file: str | None = None,
+                     relative_to: Path | None = None) -> Topology:
+    """The topology of a URDF (text or path); see `load_urdf`.
+
+    Example::
+
+        topology = urdf_to_topology('<robot name="r"><link name="base"/></robot>')
+        topology.root    # "base"
+    """
+    return load_urdf(source, file=file, relative_to=relative_to).topology
+
+
+def _joint_fields(j: Joint) -> dict[str, Any]:
+    return {"type": j.type, "parent": j.parent, "child": j.child, "origin": j.origin,
+            "axis": j.axis, "limit": j.limit, "damping": j.damping, "friction": j.friction}
+
+
+def carried(topology: Topology) -> Topology:
+    """The topology with what URDF cannot carry reset to its defaults
+    (`NOT_CARRIED`): what ``urdf_to_topology(topology_to_urdf(...))`` gives back.
+
+    Example::
+
+        assert urdf_to_topology(topology_to_urdf("r", t)) == carried(t)   # up to float noise
+    """
+    def link(lk: Link) -> Link:
+        col = lk.collision
+        if col is not None and col.rgba is not None:
+            col = Geometry(kind=col.kind, size=col.size, mesh=col.mesh, origin=col.origin)
+        return Link(name=lk.name, inertial=lk.inertial, visual=lk.visual, collision=col)
+
+    def joint(j: Joint) -> Joint:
+        fields = _joint_fields(j)
+        lim = j.limit
+        if j.type is JointType.CONTINUOUS or (
+                j.type is JointType.REVOLUTE and lim.lower is None and lim.upper is None):
+            fields["type"] = JointType.CONTINUOUS
+            fields["limit"] = Limits(velocity=lim.velocity, effort=lim.effort)
+        return Joint(name=j.name, **fields)
+
+    return Topology(links={n: link(lk) for n, lk in topology.links.items()},
+                    joints={n: joint(j) for n, j in topology.joints.items()})
+
+
+__all__ = [
+    "NOT_CARRIED",
+    "UrdfRobot",
+    "carried",
+    "load_urdf",
+    "robot_to_urdf",
+    "topology_to_urdf",
+    "urdf_to_topology",
+]
