@@ -83,8 +83,16 @@ class ConnectionLost(ClientError):
 
 
 def socket_path(path: str | None = None) -> str:
-    """`path`, else ``$BBD_SOCKET``, else ``/run/bbd/bbd.sock``."""
-    return path or os.environ.get(schema.SOCKET_ENV) or schema.DEFAULT_SOCKET
+    """`path`, else ``$BBD_SOCKET``, else ``/run/bbd/bbd.sock`` (or, when that
+    does not exist, the per-user socket of a daemon started without root)."""
+    chosen = path or os.environ.get(schema.SOCKET_ENV)
+    if chosen:
+        return chosen
+    if not os.path.exists(schema.DEFAULT_SOCKET):
+        mine = schema.user_socket()
+        if os.path.exists(mine):
+            return mine
+    return schema.DEFAULT_SOCKET
 
 
 def connect_error(path: str, e: OSError) -> ConnectError:

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import bbd
 from bbd.errors import BbdError, ConfigError
-from bbd.rpc.schema import DEFAULT_SOCKET
+from bbd.rpc.schema import DEFAULT_SOCKET, user_socket
 
 if TYPE_CHECKING:
     from bbd.config import DaemonConfig
@@ -323,6 +323,12 @@ class Daemon:
 
         activated = _listen_fds()
         self.socket_path = self.opts.socket or cfg.socket or DEFAULT_SOCKET
+        if self.socket_path == DEFAULT_SOCKET and not self.opts.socket and \
+                not _can_create(DEFAULT_SOCKET):
+            # a newcomer's `bbd --sim` as a normal user: no /run/bbd to write
+            self.socket_path = user_socket()
+            log.info("cannot create %s (not root): using %s (bbctl finds it)",
+                     DEFAULT_SOCKET, self.socket_path)
         if not activated:
             # before touching hardware: a second daemon must not grab the buses
             check_socket_path(self.socket_path)
@@ -610,6 +616,17 @@ def _listen_fds() -> list[Any]:
     from bbd.systemd import listen_fds
 
     return listen_fds()
+
+
+def _can_create(path: str) -> bool:
+    """Whether we may create `path` (its folder exists and is writable, or can be made)."""
+    folder = os.path.dirname(path) or "."
+    while not os.path.isdir(folder):
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            return False
+        folder = parent
+    return os.access(folder, os.W_OK | os.X_OK)
 
 
 def _attach_actuation(runtime: Any, hw: Any) -> None:

@@ -27,6 +27,22 @@ PROTOCOL_VERSION = 1
 DEFAULT_SOCKET = "/run/bbd/bbd.sock"
 SOCKET_ENV = "BBD_SOCKET"
 
+
+def user_socket() -> str:
+    """Where a daemon run by a non-root user listens when it cannot create
+    ``/run/bbd``: ``$XDG_RUNTIME_DIR/bbd/bbd.sock``, else ``/tmp/bbd-<uid>/bbd.sock``.
+
+    Example::
+
+        user_socket()     # "/run/user/1000/bbd/bbd.sock"
+    """
+    import os
+
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    if base:
+        return os.path.join(base, "bbd", "bbd.sock")
+    return f"/tmp/bbd-{os.getuid()}/bbd.sock"
+
 # ids are uint on the wire; msgspec bounds stop at int64, which no client reaches
 UInt = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 Seconds = Annotated[float, msgspec.Meta(ge=0)]

@@ -156,3 +156,23 @@ def test_watch_prints_ndjson_when_piped(d: Daemon) -> None:
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+def test_socket_path_resolution(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import os
+
+    from bbctl.base import socket_path
+    from bbd.rpc import schema
+
+    monkeypatch.delenv("BBD_SOCKET", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    if os.path.exists(schema.DEFAULT_SOCKET):
+        pytest.skip("a system daemon runs here")
+    assert socket_path() == schema.DEFAULT_SOCKET  # nothing anywhere: the documented default
+    mine = tmp_path / "bbd" / "bbd.sock"
+    mine.parent.mkdir()
+    mine.touch()
+    assert socket_path() == str(mine)  # a daemon started without root
+    monkeypatch.setenv("BBD_SOCKET", "/x.sock")
+    assert socket_path() == "/x.sock"
+    assert socket_path("/y.sock") == "/y.sock"
