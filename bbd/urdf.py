@@ -505,7 +505,7 @@ class _Reader:
             raise self.err("robot", "links not connected to the root (a cycle?): "
                            + ", ".join(unreached))
 
-    def document(self, text: str) -> UrdfRobot:
+    def document(self, text: str | bytes) -> UrdfRobot:
         try:
             root = ET.fromstring(text)
         except ET.ParseError as e:
@@ -550,6 +550,7 @@ def load_urdf(source: str | Path, *, file: str | None = None,
         doc.topology.joints["shoulder_pan"].limit.upper
     """
     mesh_from: Path | None = None
+    text: str | bytes
     if _is_text(source):
         text = str(source)
         name = file or "<urdf>"
@@ -557,11 +558,10 @@ def load_urdf(source: str | Path, *, file: str | None = None,
         path = Path(source)
         name = file or str(path)
         try:
-            text = path.read_text(encoding="utf-8")
+            # bytes: the XML declaration's encoding decides, as for any XML reader
+            text = path.read_bytes()
         except OSError as e:
             raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
-        except UnicodeDecodeError as e:
-            raise ConfigError(name, "", f"not UTF-8 text: {e}") from None
         mesh_from = path.resolve().parent
     mesh_to = relative_to.resolve() if relative_to is not None else None
     doc = _Reader(name, mesh_from, mesh_to).document(text)

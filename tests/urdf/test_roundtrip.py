@@ -52,10 +52,12 @@ def test_the_comparison_sees_a_changed_field() -> None:
     topology = load_robot(EXAMPLES / "so101.toml").topology
     joints = dict(topology.joints)
     j = joints["elbow_flex"]
-    joints["elbow_flex"] = replace(j, limit=replace(j.limit, upper=j.limit.upper + 1e-6))
+    assert j.limit.upper is not None
+    upper = j.limit.upper
+    joints["elbow_flex"] = replace(j, limit=replace(j.limit, upper=upper + 1e-6))
     changed = Topology(links=topology.links, joints=joints)
     assert topology_diff(topology, changed) == [
-        f"joints.elbow_flex.limit.upper: {j.limit.upper!r} != {j.limit.upper + 1e-6!r}"]
+        f"joints.elbow_flex.limit.upper: {upper!r} != {upper + 1e-6!r}"]
 
 
 def test_what_urdf_cannot_carry_is_left_out() -> None:
@@ -104,6 +106,7 @@ def _geometry(draw: st.DrawFn, visual: bool) -> Geometry:
     kind = draw(st.sampled_from(list(GeometryKind)))
     n = {GeometryKind.BOX: 3, GeometryKind.CYLINDER: 2, GeometryKind.SPHERE: 1}.get(kind)
     mesh = None
+    size: tuple[float, ...]
     if n is None:
         mesh = draw(st.sampled_from(["arm.stl", "meshes/a b.stl", "package://arm/x.dae"]))
         size = draw(st.one_of(st.just(()), st.tuples(_positive, _positive, _positive)))
