@@ -127,9 +127,8 @@ def _cell(v: Any) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
-        if v != 0.0 and not 1e-3 <= abs(v) < 1e5:
-            return f"{v:.4g}"
-        return f"{v:.4f}"
+        # fixed point reads best in columns; noise like 1e-12 shows as 0.0000
+        return f"{v:.4f}" if abs(v) < 1e5 else f"{v:.4g}"
     if isinstance(v, list | tuple):
         return ", ".join(_cell(x) for x in v) or "-"
     if isinstance(v, dict):

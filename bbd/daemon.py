@@ -40,6 +40,7 @@ from bbd.rpc.schema import DEFAULT_SOCKET, user_socket
 if TYPE_CHECKING:
     from bbd.config import DaemonConfig
     from bbd.hardware import Hardware
+    from bbd.params import ParamStore
     from bbd.robot import Robot
     from bbd.rpc.server import Server
     from bbd.runtime import Runtime
@@ -50,6 +51,7 @@ log = logging.getLogger("bbd")
 DEFAULT_CONFIG = "/etc/bbd/bbd.toml"
 CONFIG_ENV = "BBD_CONFIG"
 EXAMPLE_ROBOT = "robots/so101.toml"
+DEFAULT_STATE_DIR = "/var/lib/bbd"
 
 #: exit codes of `bbd`
 EXIT_OK = 0
@@ -133,6 +135,7 @@ class Options:
     emulate: bool = False
     loop: str = "auto"
     check_config: bool = False
+    state_dir: str | None = None
 
 
 def parser() -> argparse.ArgumentParser:
@@ -161,6 +164,9 @@ def parser() -> argparse.ArgumentParser:
                    help="run every serial bus against an emulated servo chain (pty)")
     p.add_argument("--loop", choices=["auto", "uvloop", "asyncio"], default="auto",
                    help="event loop (auto: uvloop when installed)")
+    p.add_argument("--state-dir", metavar="DIR",
+                   help="where parameter values persist (default: config `state_dir`, "
+                   "else /var/lib/bbd)")
     p.add_argument("--check-config", action="store_true",
                    help="load and validate the config and robot file, print a summary, exit")
     p.add_argument("--version", action="version", version=f"bbd {bbd.__version__}")
@@ -182,6 +188,7 @@ def parse_args(argv: list[str] | None = None) -> Options:
         emulate=ns.emulate,
         loop=ns.loop,
         check_config=ns.check_config,
+        state_dir=ns.state_dir,
     )
 
 
@@ -271,6 +278,7 @@ class Daemon:
         self.loaded: Loaded | None = None
         self.runtime: Runtime | None = None
         self.hardware: Hardware | None = None
+        self.params: ParamStore | None = None
         self.server: Server | None = None
         self.notifier: Notifier | None = None
         self.socket_path: str | None = None
@@ -294,6 +302,10 @@ class Daemon:
             return EXIT_FAILED
         except OSError as e:
             log.error("cannot start: %s", e)
+            await self.shutdown(started=False)
+            return EXIT_FAILED
+        except Exception:
+            log.exception("cannot start")
             await self.shutdown(started=False)
             return EXIT_FAILED
         await self._stop.wait()
@@ -349,6 +361,7 @@ class Daemon:
             started_at=self.started_at,
         )
         self.server.stats_sources["loop"] = self.loop_lag.stats
+        self._serve_params()
         await self._start_hardware(loaded.robot)
         self._spawn(self.loop_lag.run())
 
@@ -371,7 +384,28 @@ class Daemon:
         assert self.loaded is not None
         runtime = Runtime(robot, result_ttl=self.loaded.config.result_ttl)
         await runtime.start()
+        await self._build_params(runtime)
         return runtime
+
+    async def _build_params(self, runtime: Runtime) -> None:
+        """The parameter store of `runtime`'s robot (replacing, on reload, the
+        old one once its pending writes are on disk)."""
+        from bbd.params import ParamStore
+
+        assert self.loaded is not None
+        if self.params is not None:
+            await self.params.close()
+        state_dir = self.opts.state_dir or self.loaded.config.state_dir or DEFAULT_STATE_DIR
+        store = ParamStore(runtime.robot, runtime.pubsub, runtime.safety, state_dir)
+        await store.start()
+        runtime.params = store
+        self.params = store
+
+    def _serve_params(self) -> None:
+        assert self.server is not None and self.params is not None
+        for name, (handler, role) in self.params.rpc_methods().items():
+            self.server.add_method(name, handler, role)
+        self.server.stats_sources["params"] = self.params.stats
 
     async def _start_hardware(self, robot: Robot) -> None:
         assert self.runtime is not None and self.server is not None
@@ -390,12 +424,21 @@ class Daemon:
         for name, (handler, role) in hw.rpc_methods().items():
             self.server.add_method(name, handler, role)
         self.server.stats_sources["hardware"] = hw.stats
+        if self.params is not None:
+            from bbd.params import HardwareTarget
+
+            # values persisted or set before the buses were up reach the servos now
+            self.params.attach(HardwareTarget(hw))
+            await self.params.apply_all()
+            self.params.watch_buses()
         log.info("hardware: %s", hw.summary())
 
     async def _stop_hardware(self) -> None:
         hw, self.hardware = self.hardware, None
         if hw is None:
             return
+        if self.params is not None:
+            self.params.attach(None)
         if self.server is not None:
             for name in hw.rpc_methods():
                 self.server.remove_method(name)
@@ -498,6 +541,7 @@ class Daemon:
         self.loaded = new
         self.server.simulation = self._simulation_name(new.robot)
         self.server.set_runtime(runtime)
+        self._serve_params()
         self._watch_status()
         try:
             await old_runtime.shutdown()
@@ -553,6 +597,11 @@ class Daemon:
                 await self.runtime.shutdown()  # cancels every command, disarms
             except Exception:
                 log.exception("runtime shutdown failed")
+        if self.params is not None:
+            try:
+                await self.params.close()  # the last value set is on disk
+            except Exception:
+                log.exception("saving the parameters failed")
         await self._stop_hardware()
         if self.server is not None:
             await self.server.close(grace=1.0)

@@ -36,6 +36,8 @@ class FrameTooLarge(BbdError):
     def __init__(self, size: int, limit: int) -> None:
         self.size = size
         self.limit = limit
+        #: frames completed in the same `feed` before the oversized header
+        self.frames: list[bytes] = []
         super().__init__(
             ErrorKind.FRAME_TOO_LARGE,
             f"frame of {size} bytes exceeds the limit of {limit} bytes",
@@ -61,7 +63,8 @@ class FrameDecoder:
     """Incremental decoder of length-prefixed frames.
 
     `feed` returns the complete frames in order. A header announcing more than
-    `max_frame` raises `FrameTooLarge`; after that the decoder is poisoned
+    `max_frame` raises `FrameTooLarge` (carrying, in `frames`, the frames that
+    came before it in the same data); after that the decoder is poisoned
     (every later `feed` raises again), because the stream is out of sync.
 
     Example::
@@ -106,9 +109,11 @@ class FrameDecoder:
                     break
                 (n,) = HEADER.unpack_from(buf, pos)
                 if n > self.max_frame:
+                    err = FrameTooLarge(n, self.max_frame)
+                    err.frames = out
                     self._error = FrameTooLarge(n, self.max_frame)
                     del buf[:]
-                    raise self._error
+                    raise err
                 pos += HEADER_SIZE
                 self._need = n
             if end - pos < self._need:

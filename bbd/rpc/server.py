@@ -193,6 +193,9 @@ class Connection(asyncio.Protocol):
         try:
             frames = self.decoder.feed(data)
         except FrameTooLarge as e:
+            # what came before the oversized header is answered first
+            for body in e.frames:
+                self.server._dispatch(self, body)
             self.server.counters["frames_too_large"] += 1
             self.send_error(None, e)
             self.close()

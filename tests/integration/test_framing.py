@@ -42,9 +42,10 @@ def test_header_over_the_limit_raises_with_the_sizes_and_poisons() -> None:
     dec = FrameDecoder(max_frame=16)
     assert dec.feed(encode_frame(b"x" * 16)) == [b"x" * 16]
     with pytest.raises(FrameTooLarge) as e:
-        dec.feed((17).to_bytes(4, "big"))
+        dec.feed(encode_frame(b"before") + (17).to_bytes(4, "big"))
     assert e.value.kind_name == "frame_too_large"
     assert e.value.data == {"size": 17, "limit": 16}
+    assert e.value.frames == [b"before"]  # not lost with the error
     # the stream is out of sync: nothing after it is trusted
     with pytest.raises(FrameTooLarge):
         dec.feed(encode_frame(b"ok"))

@@ -235,7 +235,9 @@ def test_bad_input_gets_its_kind_and_the_connection_survives(d: Daemon, c: SyncC
 def test_a_huge_frame_closes_only_that_connection(d: Daemon, c: SyncClient) -> None:
     raw = RawConn(d.socket)
     try:
-        raw.send_bytes((65537).to_bytes(4, "big") + b"x" * 100)
+        # a good request in the same write is answered before the refusal
+        raw.send_bytes(encode_frame(_msg(1, "ping")) + (65537).to_bytes(4, "big") + b"x" * 100)
+        assert raw.recv() == {"id": 1, "result": {}}
         msg = raw.recv()
         assert msg["id"] is None and msg["error"]["kind"] == "frame_too_large"
         assert msg["error"]["data"] == {"size": 65537, "limit": 65536}
