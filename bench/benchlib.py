@@ -659,9 +659,16 @@ def in_client_process(kind: str, daemon_pid: int, loop: str = "uvloop",
     cpu0 = t0 = 0.0
     th0: dict[str, float] = {}
     try:
+        waited = 0.0
         while True:
-            if not parent.poll(120):
-                raise RuntimeError("client process gave no answer in 120 s")
+            if not parent.poll(0.5):
+                waited += 0.5
+                if not p.is_alive():
+                    raise RuntimeError(f"client process died (exit code {p.exitcode})")
+                if waited > 120:
+                    raise RuntimeError("client process gave no answer in 120 s")
+                continue
+            waited = 0.0
             tag, value = parent.recv()
             if tag == "start":
                 cpu0, th0, t0 = proc_cpu_s(daemon_pid), thread_cpu_s(daemon_pid), \

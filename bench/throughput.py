@@ -5,10 +5,14 @@
    connection pipelining `--depth` requests (default 16; the daemon's
    per-connection limit is 64). Robot ``bench/robots/noop.toml``: the no-op
    is in a category with a concurrency limit of 100000, so it is never full.
-   The clients run in a separate process (spawned, uvloop) so they do not
-   share the daemon's interpreter; the daemon's CPU over the same window is
-   read from /proc (100 % = one core).
-2. Fan-out: joint-state events per second delivered to 1, 10 and 50
+   Each client count runs on a fresh daemon. The clients run in a separate
+   process (spawned, uvloop) so they do not share the daemon's interpreter;
+   the daemon's CPU over the same window is read from /proc (100 % = one
+   core).
+2. Sustained: 16 clients on one daemon for `--sustained` windows in a row,
+   with the default ``result_ttl`` (300 s: every Outcome stays retained) and
+   with 1 s: commands/s, RSS and retained outcomes after each window.
+3. Fan-out: joint-state events per second delivered to 1, 10 and 50
    subscribers (one connection each, subscribed to ``["sensor"]``), without
    and with ``max_rate``. The source is the bench rig: six emulated STS3215
    servos on a pty in this process, the daemon's Feetech bus polling them at
@@ -20,7 +24,7 @@ Goal: at least 20,000 commands/s with 16 clients on this 2-core machine.
 With ``--profile`` the 16-client run is repeated with the daemon under
 cProfile and the functions that take the time are printed.
 
-    python bench/throughput.py               # ~50 s
+    python bench/throughput.py               # ~60 s
     python bench/throughput.py --quick       # ~15 s
     python bench/throughput.py --profile --window 5
 """
@@ -47,22 +51,51 @@ from benchlib import (
 
 def commands(loop: str, clients: list[int], depth: int, warmup: float, window: float,
              log_level: str) -> tuple[list[list[Any]], dict[int, float]]:
+    """One fresh daemon per client count: finished outcomes are retained for
+    `result_ttl` (300 s), and a daemon that already holds many runs slower
+    (see `sustained`), which would penalise whichever step runs last."""
     rows: list[list[Any]] = []
     rates: dict[int, float] = {}
-    d = workdir()
-    with Daemon.start(robot_file("noop.toml", d), loop=loop, directory=d,
-                      log_level=log_level) as daemon:
-        for n in clients:
+    for n in clients:
+        d = workdir()
+        with Daemon.start(robot_file("noop.toml", d), loop=loop, directory=d,
+                          log_level=log_level) as daemon:
             w = in_client_process("commands", daemon.pid, path=daemon.socket, clients=n,
                                   depth=depth, warmup=warmup, window=window)
-            r = w.result
-            rate = r["completed"] / r["seconds"]
-            rates[n] = rate
-            rows.append([loop, n, depth, f"{rate:,.0f}", f"{w.daemon_cpu * 100:.0f} %",
-                         f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
-                         ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "none",
-                         load_avg()])
+        r = w.result
+        rate = r["completed"] / r["seconds"]
+        rates[n] = rate
+        rows.append([loop, n, depth, f"{rate:,.0f}",
+                     f"{r['rtt_p50'] / 1e3:.2f} / {r['rtt_p99'] / 1e3:.2f}",
+                     f"{w.daemon_cpu * 100:.0f} %",
+                     f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
+                     ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "none",
+                     load_avg()])
     return rows, rates
+
+
+def sustained(windows: int, depth: int, window: float, log_level: str) -> list[list[Any]]:
+    """16 clients on one daemon for several windows in a row: throughput, RSS
+    and retained outcomes, with the default `result_ttl` (300 s) and with 1 s."""
+    from benchlib import call_once, rss_mb
+
+    rows: list[list[Any]] = []
+    for ttl in (None, 1.0):
+        d = workdir()
+        config = None if ttl is None else f"result_ttl = {ttl}\n"
+        with Daemon.start(robot_file("noop.toml", d), directory=d, log_level=log_level,
+                          config=config) as daemon:
+            rss0 = rss_mb(daemon.pid)
+            for i in range(windows):
+                w = in_client_process("commands", daemon.pid, path=daemon.socket, clients=16,
+                                      depth=depth, warmup=0.2, window=window)
+                r = w.result
+                st = call_once(daemon.socket, "stats")
+                rows.append(["300 s (default)" if ttl is None else f"{ttl:g} s", i + 1,
+                             f"{r['completed'] / r['seconds']:,.0f}", f"{rss0:.0f}",
+                             f"{rss_mb(daemon.pid):.0f}", st["runtime"]["retained_outcomes"],
+                             load_avg()])
+    return rows
 
 
 def profile(loop: str, clients: int, depth: int, warmup: float, window: float,
@@ -111,15 +144,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="~15 s: 2 s windows, uvloop only")
     ap.add_argument("--loop", choices=["both", "uvloop", "asyncio"], default="both")
     ap.add_argument("--depth", type=int, default=16, help="requests in flight per client")
-    ap.add_argument("--window", type=float, default=4.0, help="seconds counted per figure")
+    ap.add_argument("--window", type=float, default=2.5, help="seconds counted per figure")
     ap.add_argument("--rate", type=float, default=500.0, help="bus rate of the fan-out source")
     ap.add_argument("--max-rate", type=float, default=50.0, help="subscribers' max_rate (Hz)")
     ap.add_argument("--log-level", default="info", help="the daemon's (default: info)")
     ap.add_argument("--profile", action="store_true",
                     help="also profile the daemon under 16 clients (cProfile)")
     ap.add_argument("--no-fanout", action="store_true")
+    ap.add_argument("--fanout-both", action="store_true",
+                    help="fan-out on asyncio too (default: the first loop only)")
+    ap.add_argument("--sustained", type=int, default=3, metavar="N",
+                    help="windows of sustained 16-client load per result_ttl (0: skip)")
     a = ap.parse_args(argv)
-    window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
+    window, warmup = (1.5, 0.5) if a.quick else (a.window, 1.0)
+    n_sustained = min(a.sustained, 2) if a.quick else a.sustained
     loops = ["uvloop", "asyncio"] if a.loop == "both" and not a.quick else \
         ["uvloop" if a.loop == "both" else a.loop]
     header("Throughput", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2])
@@ -133,16 +171,23 @@ def main(argv: list[str] | None = None) -> int:
         verdicts.append(f"{loop}: {best:,.0f} commands/s with 16 clients "
                         f"({'MET' if best >= 20_000 else 'NOT MET'}: goal >= 20,000)")
     print("## Commands (execute+wait of a no-op)\n")
-    print(table(["loop", "clients", "depth", "commands/s", "daemon CPU", "client CPU",
-                 "errors", "load"], rows))
+    print(table(["loop", "clients", "depth", "commands/s", "round trip p50/p99 ms",
+                 "daemon CPU", "client CPU", "errors", "load"], rows))
     print()
     for v in verdicts:
         print(v)
     print()
 
+    if n_sustained:
+        print("## Sustained load: 16 clients, one daemon, windows in a row\n")
+        print(table(["result_ttl", "window", "commands/s", "RSS MiB at start",
+                     "RSS MiB after", "retained outcomes", "load"],
+                    sustained(n_sustained, a.depth, window, a.log_level)))
+        print()
+
     if not a.no_fanout:
         frows: list[list[Any]] = []
-        for loop in loops[:1] if a.quick else loops:
+        for loop in loops if a.fanout_both else loops[:1]:
             frows += fanout(loop, a.rate, [1, 10, 50], a.max_rate, warmup, window)
         print("## Fan-out (JointState events from the bus to subscribers)\n")
         print(table(["loop", "source", "subscribers", "max_rate", "events/s delivered",
