@@ -1,6 +1,6 @@
 """Sweep: swing one joint back and forth around where it is, then come back.
 
-The worked example of docs/howto-command.md; tests/docs/test_examples.py runs
+The worked example of docs/howto-command.md; tests/docs/test_doc_examples.py runs
 it, so the how-to cannot drift from the code. Use it from a robot file::
 
     [states.sweeping]
@@ -9,10 +9,10 @@ it, so the how-to cannot drift from the code. Use it from a robot file::
     [commands.sweep]
     handler = "sweep:Sweep"          # docs/examples on PYTHONPATH
     category = "motion"
-    allowed_states = ["idle"]
+    allowed_states = ["idle", "sweeping"]
     cancel = ["motion"]
     timeout = "20 s"
-    options = { dwell = 0.2, during = "sweeping" }
+    options = { during = "sweeping", dwell = 0.2 }
 
 and run it: ``bbctl run sweep joint=wrist_roll amplitude=30deg count=2``.
 """
@@ -36,10 +36,11 @@ class Sweep(Command):
     """Swing a joint `amplitude` either side of its present position, `count`
     times, pausing `dwell` seconds at each end, then return to the start.
 
-    Handler options (robot file): `dwell` (s, default 0.2), `tolerance` (how
-    close counts as reached, default 0.03 rad or m), `velocity` (profile
-    speed, default the joint's limit) and `during` (a state to be in while
-    sweeping; the robot returns to ``idle`` when the sweep succeeds).
+    Handler options (robot file): `during` (required: the state to be in
+    while sweeping; the robot returns to ``idle`` when the sweep succeeds),
+    `dwell` (s, default 0.2), `tolerance` (how close counts as reached,
+    default 0.03 rad or m) and `velocity` (profile speed, default the joint's
+    limit).
     """
 
     # Declared here so every robot file gets them; a robot file may override
@@ -50,12 +51,13 @@ class Sweep(Command):
                                   doc="how far each side of the start (rad or m)"),
         "count": ArgumentSpec("count", ArgType.INT, default=2, doc="how many full swings"),
     }
-    # `during` must name a state of the robot: checked when the file is loaded
+    # `during` must name a state of the robot: checked when the file is
+    # loaded (which makes it a required option)
     state_options: ClassVar[tuple[str, ...]] = ("during",)
 
-    def __init__(self, dwell: float = 0.2, tolerance: float = 0.03,
-                 velocity: float | None = None, during: str | None = None) -> None:
-        super().__init__(dwell=dwell, tolerance=tolerance, velocity=velocity, during=during)
+    def __init__(self, during: str, dwell: float = 0.2, tolerance: float = 0.03,
+                 velocity: float | None = None) -> None:
+        super().__init__(during=during, dwell=dwell, tolerance=tolerance, velocity=velocity)
         self.dwell = dwell
         self.tolerance = tolerance
         self.velocity = velocity
@@ -91,8 +93,7 @@ class Sweep(Command):
             return Err("no_reading", f"no reading from {self.joint} yet", joint=self.joint)
         start, amplitude = present.position, goal["amplitude"]
         self.waypoints = [start + amplitude, start - amplitude] * goal["count"] + [start]
-        if self.during is not None:
-            await ctx.transition_state(self.during)
+        await ctx.transition_state(self.during)  # published on ["state_machine"]
         # every joint reading is a chance to check progress: no polling timer
         ctx.subscribe(["sensor"], types=[JointState])
         await self._send(self.waypoints[0])
@@ -112,8 +113,8 @@ class Sweep(Command):
         self.reached += 1
         if self.reached == len(self.waypoints):
             swings = (len(self.waypoints) - 1) // 2
-            return Ok({"swings": swings, "position": here},
-                      next_state=IDLE if self.during is not None else None)
+            # next_state applies as the command ends, before awaiters hear of it
+            return Ok({"swings": swings, "position": here}, next_state=IDLE)
         self.dwelling = True
         self.ctx.send_after(self.dwell, DWELL_OVER)
         return None

@@ -145,6 +145,8 @@ def test_disarm_command_cancels_a_sweep_and_a_safety_change_disarms_it() -> None
     assert by_command.error is not None and by_safety.error is not None
     assert (by_command.error.kind, by_command.error.data["by"]) == ("cancelled", "disarm")
     assert by_safety.error.kind == "disarmed"
+    # the outcome is handle_safety_state_change's (the default), not result()'s
+    assert by_safety.error.message == "stopped: robot is disarming"
 
 
 # ---- the tutorial (docs/tutorial.md) ----------------------------------------------------
