@@ -65,6 +65,7 @@ NOT_CARRIED: Mapping[str, str] = {
     "Joint.limit lower/upper of a continuous joint": "URDF ignores bounds on continuous joints",
     "Geometry.rgba of a collision shape": "URDF materials belong to visuals only",
     "a revolute joint with neither bound": "written as continuous (the same motion)",
+    "an inertial below MASSLESS_KG with zero inertia": "read back as no inertial (a frame)",
 }
 
 #: Joint types URDF has and the topology cannot hold (a robot here is a tree
@@ -246,6 +247,16 @@ def robot_to_urdf(robot: Any) -> str:
 # ---- import ----------------------------------------------------------------------------------
 
 
+#: Below this mass (kg) with a zero inertia tensor, an <inertial> is the URDF
+#: idiom for "a frame with no body" (tools that want an inertial on every link
+#: get a 1e-9 kg one). MuJoCo refuses a zero tensor, so it is read as none.
+MASSLESS_KG = 1e-6
+
+
+def _massless(mass: float, inertia: list[float] | tuple[float, ...]) -> bool:
+    return mass < MASSLESS_KG and not any(inertia)
+
+
 class _Reader:
     """Reads one URDF document; every error names the file and the element path."""
 
@@ -339,6 +350,10 @@ class _Reader:
         if inertia_el is None:
             raise self.err(w, "missing <inertia>")
         i = [self.number(inertia_el, k, w + "/inertia") for k in _INERTIA_KEYS]
+        if _massless(mass, i):
+            self.notes.append(f"{w}: a massless frame (mass {mass}, zero inertia); read as "
+                              "no inertial")
+            return None
         return Inertial(mass=mass, origin=self.origin(el, w),
                         inertia=(i[0], i[1], i[2], i[3], i[4], i[5]))
 
@@ -599,7 +614,10 @@ def carried(topology: Topology) -> Topology:
         col = lk.collision
         if col is not None and col.rgba is not None:
             col = Geometry(kind=col.kind, size=col.size, mesh=col.mesh, origin=col.origin)
-        return Link(name=lk.name, inertial=lk.inertial, visual=lk.visual, collision=col)
+        inertial = lk.inertial
+        if inertial is not None and _massless(inertial.mass, inertial.inertia):
+            inertial = None
+        return Link(name=lk.name, inertial=inertial, visual=lk.visual, collision=col)
 
     def joint(j: Joint) -> Joint:
         fields = _joint_fields(j)
