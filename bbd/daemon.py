@@ -536,6 +536,12 @@ class Daemon:
         )
         runtime = await self._build_runtime(new.robot)
         old_runtime = self.runtime
+        # the old runtime settles while its buses still run (their disarm hooks
+        # need them), then the buses go, then the new robot takes over
+        try:
+            await old_runtime.shutdown()
+        except Exception:
+            log.exception("shutting down the old runtime failed")
         await self._stop_hardware()
         self.runtime = runtime
         self.loaded = new
@@ -543,10 +549,6 @@ class Daemon:
         self.server.set_runtime(runtime)
         self._serve_params()
         self._watch_status()
-        try:
-            await old_runtime.shutdown()
-        except Exception:
-            log.exception("shutting down the old runtime failed")
         await self._start_hardware(new.robot)
 
     # ---- status and watchdog

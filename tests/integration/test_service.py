@@ -82,3 +82,27 @@ def test_sim_lockstep_runs_the_example_robot(daemon_factory: Any) -> None:
         assert e.value.kind in ("not_allowed", "invalid_params")
         assert c.disarm("test") == "disarmed"
     assert d.stop() == 0
+
+
+@pytest.mark.skipif(not _has_mujoco(), reason="mujoco is not installed")
+def test_sighup_rebuilds_the_simulated_hardware(daemon_factory: Any) -> None:
+    import signal
+
+    from bbd_itest import wait_ready
+
+    d: Daemon = daemon_factory(robot=ROOT / "etc" / "robots" / "so101.toml",
+                               args=("--sim-lockstep",))
+    c = d.client()
+    c.connect()
+    sub = c.subscribe(["sensor"], types=["JointState"])
+    before = d.notify.messages[-1]
+    d.send_signal(signal.SIGHUP)
+    reloading = d.notify.wait_for("RELOADING=1", timeout=10, after=before)
+    wait_ready(d, 20, after=reloading)
+    assert "reloaded" in d.logs() and "Traceback" not in d.logs()
+    assert c.call("sim.step", {"ticks": 2})["ticks"] == 2  # the new bus answers
+    assert sub.next(timeout=5) is not None  # the subscription moved with it
+    assert c.execute_wait("arm").ok
+    assert c.disarm("test") == "disarmed"
+    c.close()
+    assert d.stop() == 0
