@@ -259,7 +259,10 @@ class Runtime:
 
     def _new_id(self) -> str:
         while True:
-            candidate = secrets.token_hex(4)
+            # 48 bits, still short: an id is only checked against the outcomes
+            # kept and the last `seen_ids`, and 32 bits repeated within a soak
+            # of ~160k executions (a stale await then gets another's outcome)
+            candidate = secrets.token_hex(6)
             if (candidate not in self._running and candidate not in self._done
                     and candidate not in self._expired):
                 return candidate
