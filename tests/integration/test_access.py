@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -31,7 +32,7 @@ def _probe(path: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     c = SyncClient(path)
     out["role"] = c.connect().role
-    calls = {
+    calls: dict[str, Callable[[], object]] = {
         "ping": lambda: c.ping(),
         "state": lambda: c.state(),
         "commands": lambda: c.commands(),

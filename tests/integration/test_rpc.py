@@ -271,7 +271,7 @@ def test_subscription_delivers_in_order_with_types(c: SyncClient) -> None:
 def test_subscription_type_filter_and_prefix(c: SyncClient) -> None:
     sub = c.subscribe(["command"], types=["CommandEvent"])
     eid = c.execute("echo", {"x": 2})
-    statuses = []
+    statuses: list[str] = []
     while len(statuses) < 2:
         ev = sub.next(timeout=5)
         assert ev is not None
@@ -325,7 +325,7 @@ def test_unsubscribe_stops_events(c: SyncClient) -> None:
     sub = c.subscribe(["test", "chatter"])
     sub.close()
     c.run("chatter", {"count": 5})
-    assert c.ping() is None
+    c.ping()
     assert not c._events  # nothing queued for a closed subscription
     assert sub.next(timeout=0.2) is None
 
