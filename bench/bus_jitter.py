@@ -17,7 +17,9 @@ Two views of the same loop:
   ticks.
 - daemon: ``stats`` (hardware section): lateness of the bus thread's wake-up
   against its deadline and CPU time per tick (thread time: sync write + sync
-  read + hand-off), over the last 2048 ticks, plus the event loop's lag.
+  read + hand-off), over the last 2048 ticks, failed ticks and watchdog
+  faults (a stalled bus disarms the robot) in the window, and the event
+  loop's worst lag since start.
 
 Sync read time: the same six-servo sync read timed on the bus thread of a
 FeetechBus run in this process against a second emulated chain, next to the
@@ -109,6 +111,7 @@ def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str
         "achieved": achieved, "ticks": hw["ticks"] - before["ticks"],
         "missed": hw["missed_ticks"] - before["missed_ticks"],
         "failed": hw["failed_ticks"] - before["failed_ticks"],
+        "faults": hw["faults"] - before["faults"],
         "late_us": hw["lateness_us"], "cpu_us": hw["tick_cpu_us"],
         "lag_max_ms": stats.get("loop", {}).get("lag_max_ms", math.nan),
         "daemon_cpu": cpu, "load_rate": load_rate, "load": load_avg(),
@@ -173,11 +176,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{w.p50:.0f} / {w.p99:.0f} / {w.max:.0f}",
             f"{r['late_us']['p50']:.0f} / {r['late_us']['p99']:.0f} / {r['late_us']['max']:.0f}",
             f"{r['cpu_us']['p50']:.0f} / {r['cpu_us']['p99']:.0f}",
-            f"{r['missed']} / {r['wire_missed']}", r["failed"], f"{r['lag_max_ms']:.1f}",
+            f"{r['missed']} / {r['wire_missed']}", r["failed"], r["faults"],
+            f"{r['lag_max_ms']:.1f}",
             f"{r['daemon_cpu'] * 100:.0f} %", r["load"]])
     print(table(["rate", "RPC load", "achieved Hz", "wire lateness p50/p99/max us",
                  "thread lateness p50/p99/max us", "tick CPU p50/p99 us",
-                 "missed (stats / wire)", "failed", "loop lag max ms", "daemon CPU",
+                 "missed (stats / wire)", "failed", "bus faults", "loop lag max ms",
+                 "daemon CPU",
                  "load"], rows))
     print()
     worst = max(max(r["wire"].p99, r["late_us"]["p99"]) for r in results)
