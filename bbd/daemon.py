@@ -16,6 +16,7 @@ Example::
 
     bbd --robot etc/robots/so101.toml --socket /tmp/bbd.sock --sim
     bbd --check-config --config /etc/bbd/bbd.toml
+    bbd --robot etc/robots/so101.toml --export-urdf so101.urdf
 """
 
 from __future__ import annotations
@@ -135,6 +136,8 @@ class Options:
     emulate: bool = False
     loop: str = "auto"
     check_config: bool = False
+    export_urdf: str | None = None  # write the robot's URDF here ("-" = stdout), exit
+    export_mjcf: str | None = None  # write the simulation's MJCF here, exit
     state_dir: str | None = None
 
 
@@ -169,6 +172,10 @@ def parser() -> argparse.ArgumentParser:
                    "else /var/lib/bbd)")
     p.add_argument("--check-config", action="store_true",
                    help="load and validate the config and robot file, print a summary, exit")
+    p.add_argument("--export-urdf", metavar="FILE",
+                   help="write the robot's topology as a URDF to FILE ('-': stdout), exit")
+    p.add_argument("--export-mjcf", metavar="FILE",
+                   help="write the MuJoCo model `--sim` runs to FILE ('-': stdout), exit")
     p.add_argument("--version", action="version", version=f"bbd {bbd.__version__}")
     return p
 
@@ -188,6 +195,8 @@ def parse_args(argv: list[str] | None = None) -> Options:
         emulate=ns.emulate,
         loop=ns.loop,
         check_config=ns.check_config,
+        export_urdf=ns.export_urdf,
+        export_mjcf=ns.export_mjcf,
         state_dir=ns.state_dir,
     )
 
@@ -288,6 +297,8 @@ class Daemon:
         self._stop_reason = ""
         self._sigints = 0
         self._reloading = False
+        #: startup finished (READY=1 sent); SIGHUP is honoured from then on
+        self.serving = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._status_sub: Any = None
         self.loop_lag = _LagMeter()
@@ -375,6 +386,7 @@ class Daemon:
 
         self._watch_status()
         self.notifier.ready(self.status_text())
+        self.serving = True
         self._start_watchdog()
         log.info("ready: %s", self.status_text())
 
@@ -475,6 +487,10 @@ class Daemon:
         os._exit(EXIT_FORCED)
 
     def _on_sighup(self) -> None:
+        if self._stop.is_set() or not self.serving:
+            log.warning("SIGHUP ignored: the daemon is %s",
+                        "stopping" if self._stop.is_set() else "still starting")
+            return
         if self._reloading:
             log.warning("SIGHUP: a reload is already running")
             return
@@ -759,12 +775,52 @@ def check_config(opts: Options) -> int:
     return EXIT_OK
 
 
+def export_files(opts: Options) -> int:
+    """``bbd --export-urdf FILE`` / ``--export-mjcf FILE``: load the robot,
+    write the file(s) (``-`` = stdout), 0; or 1 and the error.
+
+    Example::
+
+        bbd --robot etc/robots/so101.toml --export-urdf so101.urdf
+    """
+    try:
+        loaded = load(opts)
+        outputs: list[tuple[str, str]] = []
+        if opts.export_urdf:
+            from bbd.urdf import robot_to_urdf
+
+            outputs.append((opts.export_urdf, robot_to_urdf(loaded.robot)))
+        if opts.export_mjcf:
+            try:  # MuJoCo is the optional `sim` extra: imported only when asked for
+                from drivers.mujoco.mjcf import export_robot_mjcf
+            except ImportError as e:
+                print(f"bbd: --export-mjcf needs MuJoCo (pip install 'bbd[sim]'): {e}",
+                      file=sys.stderr)
+                return EXIT_FAILED
+            outputs.append((opts.export_mjcf, export_robot_mjcf(loaded.robot)))
+        for target, text in outputs:
+            if target == "-":
+                sys.stdout.write(text)
+            else:
+                Path(target).write_text(text, encoding="utf-8")
+                print(f"wrote {target}", file=sys.stderr)
+    except BbdError as e:
+        print(f"bbd: cannot export: {e.message}", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as e:
+        print(f"bbd: cannot write: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def main(argv: list[str] | None = None) -> int:
     """The `bbd` console script."""
     opts = parse_args(argv)
     setup_logging(opts.log_level or "info")
     if opts.check_config:
         return check_config(opts)
+    if opts.export_urdf or opts.export_mjcf:
+        return export_files(opts)
     # the bus threads need the GIL often; FACTS.md "GIL starvation"
     sys.setswitchinterval(0.001)
     return _run(lambda: Daemon(opts).run(), opts.loop)
