@@ -297,6 +297,13 @@ class Command:
         ``cancelled``, ``timeout`` or ``disarmed``."""
         return Err(reason)
 
+    def handle_options(self, options: dict[str, Any]) -> Result | None:
+        """A parameter that the command's options reference changed while it
+        runs: `options` are the options resolved again (the default stores
+        them in `self.options`). Return a result to finish, or None."""
+        self.options = options
+        return None
+
     def handle_safety_state_change(self, state: SafetyState) -> Result | None:
         """The robot started disarming, is disarmed or is in error. Return a
         result to end (default ``Err("disarmed")``) or None to keep running."""
@@ -349,7 +356,8 @@ class Context:
         self.command = execution.spec.name
         self.robot = host.robot
         self.safety = host.safety
-        self.params: Mapping[str, Any] = MappingProxyType({})
+        #: current parameter values by dotted name, read-only and live
+        self.params: Mapping[str, Any] = _params_view(host)
         self.log = _ExecLog(log, {"command": self.command, "execution_id": self.execution_id})
         self.active = True
 
@@ -416,6 +424,26 @@ class Context:
                                f"finite number, got {value!r}", argument=name,
                                reason="not a number")
         return act.set_positions(dict(targets), velocity)
+
+
+def _params_view(host: Any) -> Mapping[str, Any]:
+    """The host's parameter store values (a live view), else the defaults."""
+    store = getattr(host, "params", None)
+    values = getattr(store, "values", None)
+    if isinstance(values, Mapping):
+        return values
+    from bbd.params import defaults
+
+    return MappingProxyType(defaults(host.robot))
+
+
+class OptionsChanged:
+    """Mailbox item: a referenced parameter changed; `options` resolved again."""
+
+    __slots__ = ("options",)
+
+    def __init__(self, options: dict[str, Any]) -> None:
+        self.options = options
 
 
 # ---- the runner ------------------------------------------------------------------------------
@@ -534,7 +562,9 @@ class Execution:
         if not is_command_class(handler):
             value = await handler(self.goal, self.ctx)
             return value if isinstance(value, Ok | Err) else Ok(value)
-        self.handler = handler(**self.spec.options)
+        options = self._resolved_options()
+        self._watch_params()
+        self.handler = handler(**options)
         where = "handle_command"
         result = await _maybe(self.handler.handle_command(self.goal, self.ctx))
         while True:
@@ -542,8 +572,36 @@ class Execution:
             if checked is not None:
                 return checked
             message = await self._next_mail()
+            if isinstance(message, OptionsChanged):
+                where = "handle_options"
+                result = await _maybe(self.handler.handle_options(message.options))
+                continue
             where = "handle_info"
             result = await _maybe(self.handler.handle_info(message))
+
+    def _resolved_options(self) -> dict[str, Any]:
+        from bbd.params import resolve_options
+
+        resolved: dict[str, Any] = resolve_options(self.spec.options, self.ctx.params)
+        return resolved
+
+    def _watch_params(self) -> None:
+        """Options that reference parameters: a change reaches `handle_options`
+        through the mailbox, in order with the handler's other messages."""
+        from bbd.messages import ParameterChanged
+        from bbd.params import option_refs
+
+        refs = option_refs(self.spec.options)
+        if not refs:
+            return
+
+        def changed(message: Message) -> None:
+            payload = message.payload
+            if isinstance(payload, ParameterChanged) and payload.name in refs:
+                self._post(OptionsChanged(self._resolved_options()))
+
+        self._subs.append(self.host.pubsub.subscribe_callback(["param"], changed,
+                                                              [ParameterChanged]))
 
     @staticmethod
     def _check(result: Any, where: str) -> Result | None:

@@ -735,10 +735,28 @@ class _Builder:
         simulation = None
         if raw.simulation is not None:
             simulation = convert(raw.simulation, SimulationConfig, "simulation", self.file)
+        parameters = self.parameters(commands, actuators, buses)
         return Robot(name=raw.name, topology=topology, states=states,
                      initial_state=raw.initial_state, categories=categories,
                      commands=commands, buses=buses, actuators=actuators,
-                     simulation=simulation, source=source, parameters=dict(raw.parameters))
+                     simulation=simulation, source=source, parameters=parameters)
+
+    def parameters(self, commands: Mapping[str, CommandSpec],
+                   actuators: Mapping[str, ActuatorConfig],
+                   buses: Mapping[str, BusConfig]) -> dict[str, Any]:
+        """``[parameters]`` (see bbd.params), and every handler option that
+        references one (``{ param = "group.name" }``) checked against them."""
+        from bbd.params import option_refs, parse_parameters
+
+        specs = parse_parameters(self.raw.parameters, self.file, actuators, buses)
+        for cmd in commands.values():
+            for opt, value in cmd.options.items():
+                for ref in sorted(option_refs(value)):
+                    if ref not in specs:
+                        raise self.err(f"commands.{cmd.name}.options.{opt}", f"unknown "
+                                       f"parameter {ref!r}; expected one of: "
+                                       + (", ".join(specs) or "(no parameters declared)"))
+        return dict(specs)
 
 
 # ---- URDF (``urdf = "robot.urdf"`` instead of [links]/[joints]) ---------------------------------

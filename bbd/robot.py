@@ -212,7 +212,7 @@ class Robot:
     actuators: dict[str, ActuatorConfig] = field(default_factory=dict)
     simulation: SimulationConfig | None = None
     source: Path | None = None
-    #: placeholder: the parameters issue defines what goes here
+    #: dotted name ("motion.speed") -> bbd.params.ParamSpec, from [parameters]
     parameters: dict[str, Any] = field(default_factory=dict)
 
     @property

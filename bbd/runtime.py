@@ -133,6 +133,9 @@ class Runtime:
         self._refusals: collections.Counter[str] = collections.Counter()
         self._abandoned = 0
         self._transitions = 0
+        #: the parameter store (bbd.params.ParamStore) the daemon sets; command
+        #: contexts read ctx.params from it (None: the robot file's defaults)
+        self.params: Any = None
 
     # ---- lifecycle
 

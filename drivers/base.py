@@ -130,6 +130,24 @@ class BusStats:
         }
 
 
+@dataclass(frozen=True, slots=True)
+class BindableRegister:
+    """A register a robot-file parameter may be bound to (``bind = {...}``):
+    its raw range and whether writing it needs torque off (EEPROM-area
+    registers, gains the servo reads only while idle).
+
+    Example::
+
+        BindableRegister("p_gain", 0, 254, needs_torque_off=True, doc="position P gain")
+    """
+
+    name: str
+    minimum: int
+    maximum: int
+    needs_torque_off: bool = False
+    doc: str = ""
+
+
 StateSink = Callable[[dict[str, Sample], float, bool], None]  # samples, unix ts, estimated
 FaultSink = Callable[[BusFault], None]
 StatusSink = Callable[[BusState, str], None]
@@ -141,6 +159,8 @@ class Bus(abc.ABC):
     driver: ClassVar[str] = ""
     #: True when positions are estimated (open loop), e.g. PCA9685
     estimated: ClassVar[bool] = False
+    #: registers parameters may be bound to, by name (see `apply_param`)
+    bindable: ClassVar[Mapping[str, BindableRegister]] = {}
 
     def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
         self.name = name
@@ -197,6 +217,13 @@ class Bus(abc.ABC):
     @abc.abstractmethod
     def torque(self, on: bool) -> None:
         """Torque on or off for every actuator on the bus."""
+
+    def apply_param(self, actuator: str, register: str, value: int) -> None:
+        """Write a bound parameter's value to one actuator's register (one of
+        `bindable`) and confirm it. Bus thread only: run it with
+        ``await bus.call(lambda: bus.apply_param(...))``. Raise BbdError to refuse.
+        """
+        raise NotImplementedError(f"{self.driver} bus has no bindable registers")
 
     def prepare_emergency(self) -> None:
         """Called on the bus thread at arm time: open whatever `emergency_stop`

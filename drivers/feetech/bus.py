@@ -40,13 +40,14 @@ import serial
 
 from bbd.config import BusConfig
 from bbd.errors import BbdError, BusFault, ErrorKind
-from drivers.base import Actuator, Bus, Sample
+from drivers.base import Actuator, BindableRegister, Bus, Sample
 from drivers.feetech import codec
 from drivers.feetech.codec import BROADCAST_ID, Corrupt, Packet, StatusError, StreamParser
 from drivers.feetech.table import (
     GOAL_BLOCK,
     MODELS_BY_NUMBER,
     STATE_BLOCK,
+    Area,
     Model,
     Reg,
     model,
@@ -61,6 +62,19 @@ ESTOP_PACKET = codec.write(BROADCAST_ID, Reg.TORQUE_ENABLE.reg.address, b"\x00")
 #: status timeout while opening (at least; `timeout_ms` when that is longer)
 HANDSHAKE_TIMEOUT_S = 0.05
 _MAX_SPEED = 0x7FFF  # 15 magnitude bits in Goal Velocity
+
+#: registers a robot-file parameter may be bound to: name -> (register, max raw value).
+#: EEPROM-area ones need torque off. Written with Lock left as it is, so the
+#: value holds until the servo loses power (bbd re-applies it when the bus comes
+#: up) and the EEPROM is not worn by tuning.
+BOUND_REGISTERS: dict[str, tuple[Reg, int, str]] = {
+    "p_gain": (Reg.P_GAIN, 254, "position loop P gain"),
+    "d_gain": (Reg.D_GAIN, 254, "position loop D gain"),
+    "i_gain": (Reg.I_GAIN, 254, "position loop I gain"),
+    "max_torque": (Reg.MAX_TORQUE, 1000, "torque ceiling, 0.1 % of stall torque"),
+    "protection_current": (Reg.PROTECTION_CURRENT, 511, "overcurrent threshold, 6.5 mA"),
+    "torque_limit": (Reg.TORQUE_LIMIT, 1000, "torque limit now, 0.1 % of stall torque"),
+}
 
 
 class ServoInfo(msgspec.Struct, frozen=True, kw_only=True):
@@ -82,6 +96,11 @@ class FeetechBus(Bus):
 
     driver = "feetech"
     acceleration: int = 0
+    bindable = {
+        name: BindableRegister(name, 0, top, needs_torque_off=reg.reg.area is Area.EEPROM,
+                               doc=doc)
+        for name, (reg, top, doc) in BOUND_REGISTERS.items()
+    }
 
     def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
         super().__init__(name, config, actuators)
@@ -284,6 +303,40 @@ class FeetechBus(Bus):
                 found.append(info)
             self.last_beat = time.monotonic()
         return found
+
+    def apply_param(self, actuator: str, register: str, value: int) -> None:
+        """Write a bound parameter to one servo's register and read it back.
+        EEPROM-area registers are refused while torque is on.
+
+        Example::
+
+            await bus.call(lambda: bus.apply_param("shoulder_pan", "p_gain", 24))
+        """
+        act = next((a for a in self.actuators if a.name == actuator), None)
+        bound = BOUND_REGISTERS.get(register)
+        if act is None or bound is None:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {self.name}: no register "
+                           f"{register!r} of actuator {actuator!r}", argument="register",
+                           reason="unknown register", bus=self.name)
+        reg, top, _doc = bound
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"{register}: {value!r} is outside "
+                           f"0..{top}", argument="value", reason="out of range", min=0, max=top)
+        if reg.reg.area is Area.EEPROM and self.torque_on:
+            raise BbdError(ErrorKind.NOT_ALLOWED, f"{register} of {actuator} needs torque "
+                           "off", current_state="armed", allowed_states=["disarmed"])
+        m = self.models[act.joint]
+        r = reg.reg
+
+        def attempt() -> None:
+            self._transact(codec.write(act.id, r.address, m.encode(reg, value)), [act.id], 0)
+            got = self._read_reg(act.id, reg)
+            if got != value:
+                raise BusFault(self.name, f"servo {act.id} ({actuator}) kept {register} = "
+                               f"{got}, not {value}", device=act.id, fault="write",
+                               transient=True)
+
+        self._retry(attempt)
 
     # ---- mapping -------------------------------------------------------------------------
 

@@ -1,0 +1,113 @@
+"""Parameters bound to servo registers, against the emulated Feetech chain on a
+real pty: the real Hardware, FeetechBus thread and emulator, in-process so the
+emulated registers can be read."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import pytest
+from conftest import ARM_ROBOT
+
+from bbd.config import load_robot
+from bbd.errors import BbdError, ErrorKind
+from bbd.hardware import build_hardware
+from bbd.params import HardwareTarget, ParamStore
+from bbd.runtime import Runtime
+from drivers.feetech.emulator import FeetechChain
+from drivers.feetech.table import Reg
+
+ROBOT = load_robot(ARM_ROBOT)
+
+
+@asynccontextmanager
+async def arm_rig() -> AsyncIterator[tuple[Runtime, ParamStore, FeetechChain]]:
+    runtime = Runtime(ROBOT)
+    await runtime.start()
+    hw = await build_hardware(runtime, ROBOT, emulate=True)
+    runtime.actuation = hw
+    store = ParamStore(ROBOT, runtime.pubsub, runtime.safety, None)
+    await store.start()
+    try:
+        await hw.start()
+        chain = hw.emulators[0].chain
+        assert isinstance(chain, FeetechChain)
+        store.attach(HardwareTarget(hw))
+        yield runtime, store, chain
+    finally:
+        await store.close()
+        await runtime.shutdown()
+        await hw.stop()
+        for e in hw.emulators:
+            e.stop()
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(coro)
+
+
+def test_bound_values_reach_the_servo_registers() -> None:
+    async def main() -> None:
+        async with arm_rig() as (_runtime, store, chain):
+            # the emulator powers up with P = D = 32; the robot file says 28 / 32
+            assert chain.get(1, Reg.P_GAIN) == 32
+            assert await store.apply_all() == 2 + 1 + 2
+            assert [chain.get(i, Reg.P_GAIN) for i in (1, 2)] == [28, 28]
+            assert [chain.get(i, Reg.TORQUE_LIMIT) for i in (1, 2)] == [800, 800]
+            await store.set("servo.p_gain", 40)
+            assert [chain.get(i, Reg.P_GAIN) for i in (1, 2)] == [40, 40]
+            await store.set("servo.elbow_d", 12)
+            assert chain.get(2, Reg.D_GAIN) == 12 and chain.get(1, Reg.D_GAIN) == 32
+            with pytest.raises(BbdError) as e:
+                await store.set("servo.p_gain", 65)  # above the declared max
+            assert e.value.kind is ErrorKind.INVALID_ARGUMENT and e.value.data["max"] == 64
+            assert chain.get(1, Reg.P_GAIN) == 40
+    run(main())
+
+
+def test_torque_off_registers_are_refused_while_armed() -> None:
+    async def main() -> None:
+        async with arm_rig() as (runtime, store, chain):
+            await runtime.safety.arm()
+            assert chain.get(1, Reg.TORQUE_ENABLE) == 1
+            with pytest.raises(BbdError) as e:
+                await store.set("servo.p_gain", 50)
+            assert e.value.kind is ErrorKind.NOT_ALLOWED
+            assert e.value.data["current_state"] == "armed"
+            assert e.value.data["allowed_states"] == ["disarmed"]
+            assert chain.get(1, Reg.P_GAIN) == 32 and store.get("servo.p_gain") == 28
+            # an SRAM register may change while armed
+            await store.set("servo.torque_limit", 500)
+            assert [chain.get(i, Reg.TORQUE_LIMIT) for i in (1, 2)] == [500, 500]
+            await runtime.safety.disarm("test")
+            await store.set("servo.p_gain", 50)
+            assert chain.get(1, Reg.P_GAIN) == 50
+    run(main())
+
+
+def test_the_bus_refuses_a_gain_write_with_torque_on_even_if_asked_directly() -> None:
+    async def main() -> None:
+        async with arm_rig() as (runtime, store, chain):
+            await runtime.safety.arm()
+            target = store.target
+            assert isinstance(target, HardwareTarget)
+            with pytest.raises(BbdError) as e:
+                await target.apply("shoulder", "p_gain", 10)
+            assert e.value.kind is ErrorKind.NOT_ALLOWED
+            assert chain.get(1, Reg.P_GAIN) == 32
+    run(main())
+
+
+def test_a_failed_write_keeps_the_old_value() -> None:
+    async def main() -> None:
+        async with arm_rig() as (_runtime, store, chain):
+            chain.faults.missing.add(2)  # the elbow stops answering
+            with pytest.raises(BbdError) as e:
+                await store.set("servo.elbow_d", 5)
+            assert e.value.kind is ErrorKind.HARDWARE
+            assert e.value.data["actuator"] == "elbow"
+            assert store.get("servo.elbow_d") == 32
+    run(main())
