@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bbd_itest import LOOPS, ROBOT, Daemon, daemon_env, wait_ready
+from bbd_itest import LOOPS, ROBOT, Daemon, RawConn, daemon_env, wait_ready
 
 from bbctl.base import ConnectionLost, RpcError
 
@@ -30,12 +30,14 @@ def test_sigterm_cancels_disarms_removes_the_socket_and_exits_0(daemon_factory: 
     assert c.execute_wait("arm").ok
     eid = c.execute("hold")
     sub = c.subscribe(["state_machine"])
-    raw_await = d.client()
-    raw_await.connect()
+    waiter = RawConn(d.socket)
+    waiter.request(1, "await", {"id": eid})
+    waiter.call(2, "ping")  # answered after the await was dispatched: it is in flight
     d.send_signal(signal.SIGTERM)
     # the awaiting client gets the cancellation, not a dropped connection
-    out = raw_await.await_(eid)
-    assert out.error is not None and out.error.kind == "cancelled"
+    out = waiter.response(1)
+    assert out["result"]["error"]["kind"] == "cancelled"
+    waiter.close()
     # and the robot went through disarming to disarmed before the daemon left
     seen = []
     try:
