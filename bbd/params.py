@@ -611,6 +611,7 @@ class ParamStore:
         self._writer: asyncio.Task[None] | None = None
         self._waiters: list[_Waiter] = []
         self._bus_sub: Any = None
+        self._tasks: set[asyncio.Task[int]] = set()
         self._closed = False
         self._lock: asyncio.Lock | None = None
         self.counters = _Counters()
@@ -853,7 +854,9 @@ class ParamStore:
         def on_status(msg: Message) -> None:
             if isinstance(msg.payload, BusStatus) and msg.payload.state is BusState.UP \
                     and len(msg.topic) >= 2:
-                asyncio.get_running_loop().create_task(self.apply_all(bus=msg.topic[1]))
+                task = asyncio.get_running_loop().create_task(self.apply_all(bus=msg.topic[1]))
+                self._tasks.add(task)  # a task nobody references may be collected
+                task.add_done_callback(self._tasks.discard)
 
         self._bus_sub = self.pubsub.subscribe_callback(["bus"], on_status, [BusStatus])
 
