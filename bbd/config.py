@@ -527,14 +527,20 @@ class _Builder:
         if raw.urdf is not None:
             if raw.links or raw.joints:
                 raise self.err("urdf", "give either urdf or [links]/[joints], not both")
+            from bbd.urdf import read_urdf
+
             path = Path(raw.urdf)
             if not path.is_absolute() and source is not None:
                 path = source.parent / path
             try:
-                text = path.read_text(encoding="utf-8")
+                data = path.read_bytes()
             except OSError as e:
                 raise self.err("urdf", f"cannot read {str(path)!r}: {e.strerror or e}") from None
-            links, joints = parse_urdf(text, str(path))
+            # mesh names in the URDF are relative to its folder; in the topology,
+            # to the robot file's (where the simulation resolves them)
+            imported = read_urdf(data, file=str(path), base_dir=path.parent,
+                                 relative_to=source.parent if source else None).topology
+            links, joints = imported.links, imported.joints
         else:
             links = {name: self.link(name, v) for name, v in raw.links.items()}
             joints = {name: self.joint(name, v, links) for name, v in raw.joints.items()}
@@ -762,143 +768,19 @@ class _Builder:
 # ---- URDF (``urdf = "robot.urdf"`` instead of [links]/[joints]) ---------------------------------
 
 
-def _floats(text: str | None, n: int, default: tuple[float, ...], where: str,
-            file: str) -> tuple[float, ...]:
-    if text is None:
-        return default
-    try:
-        values = tuple(float(v) for v in text.split())
-    except ValueError:
-        raise ConfigError(file, where, f"expected {n} numbers, got {text!r}") from None
-    if len(values) != n:
-        raise ConfigError(file, where, f"expected {n} numbers, got {text!r}")
-    return values
-
-
-def _urdf_origin(el: Any, where: str, file: str) -> Origin:
-    if el is None:
-        return Origin()
-    x, y, z = _floats(el.get("xyz"), 3, (0.0, 0.0, 0.0), where + ".xyz", file)
-    r, p, w = _floats(el.get("rpy"), 3, (0.0, 0.0, 0.0), where + ".rpy", file)
-    return Origin((x, y, z), (r, p, w))
-
-
-def _urdf_geometry(el: Any, where: str, file: str,
-                   materials: Mapping[str, tuple[float, float, float, float]]) -> Geometry | None:
-    if el is None:
-        return None
-    geom = el.find("geometry")
-    if geom is None or len(geom) == 0:
-        raise ConfigError(file, where + ".geometry", "expected a box, cylinder, sphere or mesh")
-    shape = geom[0]
-    size: tuple[float, ...]
-    mesh = None
-    if shape.tag == "box":
-        size = _floats(shape.get("size"), 3, (), where + ".box.size", file)
-    elif shape.tag == "cylinder":
-        size = (float(shape.get("radius", "0")), float(shape.get("length", "0")))
-    elif shape.tag == "sphere":
-        size = (float(shape.get("radius", "0")),)
-    elif shape.tag == "mesh":
-        mesh = shape.get("filename")
-        size = _floats(shape.get("scale"), 3, (), where + ".mesh.scale", file)
-    else:
-        raise ConfigError(file, where + ".geometry", f"unsupported geometry {shape.tag!r}")
-    rgba = None
-    mat = el.find("material")
-    if mat is not None:
-        color = mat.find("color")
-        if color is not None:
-            c = _floats(color.get("rgba"), 4, (), where + ".material.rgba", file)
-            rgba = (c[0], c[1], c[2], c[3])
-        elif mat.get("name") in materials:
-            rgba = materials[mat.get("name")]
-    return Geometry(kind=GeometryKind(shape.tag), size=size, mesh=mesh,
-                    origin=_urdf_origin(el.find("origin"), where + ".origin", file), rgba=rgba)
-
-
 def parse_urdf(text: str, file: str = "<urdf>") -> tuple[dict[str, Link], dict[str, Joint]]:
-    """Links and joints from URDF text (SI already). Planar and floating
-    joints are refused; errors are ConfigErrors with an XML-ish path.
+    """Links and joints from URDF text: `bbd.urdf.urdf_to_topology` (planar
+    and floating joints refused; errors are ConfigErrors with an element path
+    such as ``robot/joint[j]/limit``).
 
     Example::
 
         links, joints = parse_urdf(open("so101.urdf").read(), "so101.urdf")
     """
-    import xml.etree.ElementTree as ET
+    from bbd.urdf import read_urdf
 
-    try:
-        root = ET.fromstring(text)
-    except ET.ParseError as e:
-        raise ConfigError(file, "", f"not valid XML: {e}") from None
-    if root.tag != "robot":
-        raise ConfigError(file, "", f"expected a <robot> element, got <{root.tag}>")
-    materials: dict[str, tuple[float, float, float, float]] = {}
-    for m in root.findall("material"):
-        color = m.find("color")
-        if m.get("name") and color is not None:
-            c = _floats(color.get("rgba"), 4, (), f"material.{m.get('name')}", file)
-            materials[m.get("name", "")] = (c[0], c[1], c[2], c[3])
-    links: dict[str, Link] = {}
-    for el in root.findall("link"):
-        name = el.get("name") or ""
-        where = f"link.{name}"
-        inertial = None
-        ie = el.find("inertial")
-        if ie is not None:
-            mass_el = ie.find("mass")
-            mass = float(mass_el.get("value", "0")) if mass_el is not None else 0.0
-            it = ie.find("inertia")
-            keys = ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")
-            inertia = tuple(float(it.get(k, "0")) if it is not None else 0.0 for k in keys)
-            inertial = Inertial(mass=mass, origin=_urdf_origin(ie.find("origin"),
-                                                               where + ".inertial", file),
-                                inertia=(inertia[0], inertia[1], inertia[2], inertia[3],
-                                         inertia[4], inertia[5]))
-        links[name] = Link(name=name, inertial=inertial,
-                           visual=_urdf_geometry(el.find("visual"), where + ".visual", file,
-                                                 materials),
-                           collision=_urdf_geometry(el.find("collision"),
-                                                    where + ".collision", file, materials))
-    joints: dict[str, Joint] = {}
-    for el in root.findall("joint"):
-        name = el.get("name") or ""
-        where = f"joint.{name}"
-        jtype = el.get("type", "")
-        if jtype not in {t.value for t in JointType}:
-            raise ConfigError(file, where + ".type", f"unsupported joint type {jtype!r}; "
-                              "expected one of: " + ", ".join(t.value for t in JointType))
-        parent, child = el.find("parent"), el.find("child")
-        refs = {"parent": parent.get("link") if parent is not None else None,
-                "child": child.get("link") if child is not None else None}
-        for key, ref in refs.items():
-            if ref not in links:
-                raise ConfigError(file, f"{where}.{key}", f"unknown link {ref!r}")
-        axis_el = el.find("axis")
-        # URDF's default axis is x
-        ax = _floats(axis_el.get("xyz") if axis_el is not None else None, 3,
-                     (1.0, 0.0, 0.0), where + ".axis", file)
-        lim = el.find("limit")
-        limit = Limits()
-        if lim is not None:
-            def num(key: str, lim: Any = lim) -> float | None:
-                v = lim.get(key)
-                return float(v) if v is not None else None
-
-            lower, upper = num("lower"), num("upper")
-            if jtype == "continuous":
-                lower = upper = None
-            limit = Limits(lower=lower, upper=upper, velocity=num("velocity"),
-                           effort=num("effort"))
-        dyn = el.find("dynamics")
-        joints[name] = Joint(
-            name=name, type=JointType(jtype), parent=str(refs["parent"]),
-            child=str(refs["child"]), origin=_urdf_origin(el.find("origin"), where + ".origin",
-                                                          file),
-            axis=(ax[0], ax[1], ax[2]), limit=limit,
-            damping=float(dyn.get("damping", "0")) if dyn is not None else 0.0,
-            friction=float(dyn.get("friction", "0")) if dyn is not None else 0.0)
-    return links, joints
+    topology = read_urdf(text, file=file).topology
+    return topology.links, topology.joints
 
 
 def _parse_toml(text: str, file: str) -> dict[str, Any]:

@@ -545,48 +545,61 @@ class _Reader:
                          notes=tuple(self.notes))
 
 
-def _is_text(source: str | Path) -> bool:
-    return isinstance(source, str) and source.lstrip().startswith("<")
+def load_urdf(source: str | bytes | Path, *, file: str | None = None,
+              base_dir: Path | None = None, relative_to: Path | None = None) -> UrdfRobot:
+    """Parse a URDF: `source` is its text (bytes, or a str starting with ``<``)
+    or a path to read.
 
-
-def load_urdf(source: str | Path, *, file: str | None = None,
-              relative_to: Path | None = None) -> UrdfRobot:
-    """Parse a URDF: `source` is its text (a str starting with ``<``) or a path.
-
-    `file` names it in errors (default: the path, or ``<urdf>``). With a path
-    and `relative_to` (the robot file's folder), relative mesh filenames are
-    re-expressed relative to `relative_to`, so the topology's meshes resolve
-    where `bbd.robot.Robot.resolve_path` looks. Problems are `ConfigError`
-    with an element path: ``robot/joint[shoulder_pan]/limit: missing 'upper'``.
+    `file` names it in errors (default: the path, or ``<urdf>``). Relative
+    mesh filenames in the URDF are relative to `base_dir` (default: the
+    path's folder); with `relative_to` (the robot file's folder) they are
+    re-expressed relative to that, so the topology's meshes resolve where
+    `bbd.robot.Robot.resolve_path` looks. Problems are `ConfigError` with an
+    element path: ``robot/joint[shoulder_pan]/limit: missing 'upper'``.
 
     Example::
 
         doc = load_urdf(Path("arm/arm.urdf"), relative_to=Path("."))
         doc.topology.joints["shoulder_pan"].limit.upper
     """
-    mesh_from: Path | None = None
-    text: str | bytes
-    if _is_text(source):
-        text = str(source)
-        name = file or "<urdf>"
-    else:
-        path = Path(source)
-        name = file or str(path)
-        try:
-            # bytes: the XML declaration's encoding decides, as for any XML reader
-            text = path.read_bytes()
-        except OSError as e:
-            raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
-        mesh_from = path.resolve().parent
+    if isinstance(source, bytes) or (isinstance(source, str)
+                                     and source.lstrip("\ufeff \t\r\n").startswith("<")):
+        return read_urdf(source, file=file or "<urdf>", base_dir=base_dir,
+                         relative_to=relative_to)
+    path = Path(source)
+    name = file or str(path)
+    try:
+        # bytes: the XML declaration's encoding decides, as for any XML reader
+        data = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(name, "", f"cannot read: {e.strerror or e}") from None
+    return read_urdf(data, file=name, base_dir=base_dir or path.resolve().parent,
+                     relative_to=relative_to)
+
+
+def read_urdf(text: str | bytes, *, file: str = "<urdf>", base_dir: Path | None = None,
+              relative_to: Path | None = None) -> UrdfRobot:
+    """`load_urdf` of a document's text, never taken for a path.
+
+    Example::
+
+        doc = read_urdf(Path("arm.urdf").read_bytes(), file="arm.urdf")
+    """
+    mesh_from = base_dir.resolve() if base_dir is not None else None
     mesh_to = relative_to.resolve() if relative_to is not None else None
-    doc = _Reader(name, mesh_from, mesh_to).document(text)
-    for note in doc.notes:
-        log.info("%s: %s", name, note)
+    doc = _Reader(file, mesh_from, mesh_to).document(text)
+    if doc.notes:
+        # one line at info (a published URDF may have dozens), each at debug
+        log.info("%s: read with %d simplification(s), e.g. %s", file, len(doc.notes),
+                 doc.notes[0])
+        for note in doc.notes:
+            log.debug("%s: %s", file, note)
     return doc
 
 
-def urdf_to_topology(source: str | Path, *, file: str | None = None,
-                     relative_to: Path | None = None) -> Topology:
+def urdf_to_topology(source: str | bytes | Path, *, file: str | None = None,
+                     base_dir: Path | None = None, relative_to: Path | None = None
+                     ) -> Topology:
     """The topology of a URDF (text or path); see `load_urdf`.
 
     Example::
@@ -594,7 +607,7 @@ def urdf_to_topology(source: str | Path, *, file: str | None = None,
         topology = urdf_to_topology('<robot name="r"><link name="base"/></robot>')
         topology.root    # "base"
     """
-    return load_urdf(source, file=file, relative_to=relative_to).topology
+    return load_urdf(source, file=file, base_dir=base_dir, relative_to=relative_to).topology
 
 
 def _joint_fields(j: Joint) -> dict[str, Any]:
@@ -637,6 +650,7 @@ __all__ = [
     "UrdfRobot",
     "carried",
     "load_urdf",
+    "read_urdf",
     "robot_to_urdf",
     "topology_to_urdf",
     "urdf_to_topology",

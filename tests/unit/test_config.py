@@ -419,5 +419,5 @@ def test_urdf_problems_are_config_errors(tmp_path: Path) -> None:
     p.write_text(HEAD + 'urdf = "bad.urdf"\n')
     with pytest.raises(ConfigError) as e:
         load_robot(p)
-    assert e.value.path == "joint.j.type"
+    assert e.value.path == "robot/joint[j]"  # bbd.urdf element paths
     assert error('urdf = "x.urdf"\n[links.a]\n').path == "urdf"

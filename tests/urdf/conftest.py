@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+# the real `bbd --sim` harness of the simulation tests (bbd_simtest)
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "sim"))
 
 from bbd_urdftest import official_so101_dir
 

@@ -174,7 +174,7 @@ def test_extra_shapes_and_ros_extras_are_noted_not_fatal(caplog: pytest.LogCaptu
         '<joint name="j" type="revolute">' + PARENTS + LIMIT + '<mimic joint="x"/></joint>'
         '<transmission name="t"><type>SimpleTransmission</type></transmission>'
         '<gazebo reference="a"/>')
-    with caplog.at_level(logging.INFO, logger="bbd.urdf"):
+    with caplog.at_level(logging.DEBUG, logger="bbd.urdf"):
         doc = load_urdf(text, file="x.urdf")
     vis = doc.topology.links["a"].visual
     assert vis is not None and vis.kind is GeometryKind.SPHERE  # the first one
@@ -183,6 +183,8 @@ def test_extra_shapes_and_ros_extras_are_noted_not_fatal(caplog: pytest.LogCaptu
                          "robot/transmission: 1 element(s) not kept",
                          "robot/gazebo: 1 element(s) not kept")
     assert "x.urdf: robot/link[a]: 2 <visual> elements; kept the first" in caplog.text
+    infos = [r for r in caplog.records if r.levelno == logging.INFO]
+    assert len(infos) == 1 and "4 simplification(s)" in infos[0].getMessage()
 
 
 def test_path_source_and_mesh_paths(tmp_path: Path) -> None:
