@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import signal
 import threading
@@ -179,3 +180,58 @@ def test_bound_registers_under_emulate(daemon_factory: Any, state_dir: Path) -> 
         assert stats["apply_errors"] == 0 and stats["applied"] >= 2 + 1 + 2 + 2 + 2
     assert d.stop() == 0
     assert file_values(state_dir, "parm") == {"servo.p_gain": 20, "servo.torque_limit": 600}
+
+
+def _observer_probe(path: str) -> dict[str, Any]:
+    from bbctl.sync import SyncClient
+
+    out: dict[str, Any] = {}
+    with SyncClient(path) as c:
+        out["role"] = c.hello().role
+        out["get"] = c.params_get("counter.count")
+        out["list"] = sorted(c.params_list())
+        try:
+            c.params_set("counter.count", 5)
+            out["set"] = "ok"
+        except RpcError as e:
+            out["set"] = e.kind
+    return out
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="drops privileges to nobody: needs root")
+def test_observers_read_parameters_and_cannot_write_them(daemon_factory: Any,
+                                                         state_dir: Path) -> None:
+    from bbd_itest import run_as
+
+    # the socket's group is nobody's own, so nobody connects without being an operator
+    d = daemon_factory(state_dir, config='socket_group = "nogroup"\n')
+    os.chmod(d.dir, 0o755)
+    got = run_as(65534, 65534, lambda: _observer_probe(d.socket))
+    assert got["role"] == "observer" and got["get"] == 0 and "counter.count" in got["list"]
+    assert got["set"] == "forbidden"
+    with d.client() as c:
+        assert c.params_get("counter.count") == 0
+
+
+def test_bbctl_params(daemon_factory: Any, state_dir: Path) -> None:
+    import subprocess
+    import sys
+
+    from bbd_itest import daemon_env
+
+    d = daemon_factory(state_dir)
+
+    def bbctl(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "bbctl.cli", *args], capture_output=True,
+                              text=True, timeout=30, env=daemon_env({"BBD_SOCKET": d.socket}))
+
+    r = bbctl("params", "set", "motion.speed", "60 deg/s")
+    assert r.returncode == 0, r.stderr
+    r = bbctl("--json", "params", "get", "motion.speed")
+    assert r.returncode == 0 and json.loads(r.stdout) == pytest.approx(math.radians(60))
+    r = bbctl("params")
+    assert r.returncode == 0 and "motion.speed" in r.stdout and "mode.kind" in r.stdout
+    r = bbctl("params", "set", "motion.gain", "9")
+    assert r.returncode != 0 and "above max" in r.stderr + r.stdout
+    r = bbctl("params", "get", "nope")
+    assert r.returncode != 0 and "unknown" in r.stderr + r.stdout
