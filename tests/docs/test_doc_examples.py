@@ -6,18 +6,22 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+from memory_bus import MemoryBus  # docs/examples, on sys.path through conftest.py
 
 from bbd.command import Outcome
-from bbd.config import load_robot, load_robot_text
-from bbd.errors import BbdError
+from bbd.config import ActuatorConfig, BusConfig, load_robot, load_robot_text
+from bbd.errors import BbdError, BusFault
 from bbd.messages import JointState, Transition
 from bbd.robot import Robot
 from bbd.runtime import Runtime
 from bbd.testing import FakeActuation, drain, run, started_runtime
+from drivers.base import Actuator, Sample
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "docs" / "examples"
@@ -178,3 +182,54 @@ def test_nod_nods_and_comes_back_from_the_showing_state() -> None:
     assert outcome.ok and outcome.value == {"nods": 1}
     assert state == "showing"
     assert targets == [pytest.approx(0.5), pytest.approx(0.0)]
+
+
+# ---- the driver (docs/howto-driver.md) ---------------------------------------------------
+
+
+def _memory_bus(**kw: Any) -> MemoryBus:
+    acts = [Actuator(name=j, joint=j, config=ActuatorConfig(bus="m", joint=j, id=i),
+                     lower=-math.pi / 2, upper=math.pi / 2)
+            for i, j in ((1, "pan"), (2, "tilt"))]
+    return MemoryBus("m", BusConfig(driver="memory", rate_hz=200.0), acts, **kw)
+
+
+def test_memory_bus_arms_moves_clamps_and_disarms_on_a_real_thread() -> None:
+    async def main() -> None:
+        bus = _memory_bus()
+        loop = asyncio.get_running_loop()
+        readings: asyncio.Queue[dict[str, Sample]] = asyncio.Queue()
+        bus.start(loop, on_state=lambda s, ts, est: readings.put_nowait(s),
+                  on_fault=lambda f: None)
+        await bus.ready
+        assert not bus.servo_torque                      # open left it limp
+        await bus.arm()                                  # goals := present, then torque
+        assert bus.servo_torque and bus.goals() == {"pan": 0.0, "tilt": 0.0}
+        assert bus.set_goals({"pan": 3.0}) == {"pan": pytest.approx(math.pi / 2)}  # clamped
+        bus.lose_replies = 1                             # retried within the tick
+        while abs((await readings.get())["pan"].position - math.pi / 2) > 1e-3:
+            pass
+        assert bus.stats.retries == 1
+        assert await bus.disarm() is True and not bus.servo_torque
+        await bus.arm()
+        assert await bus.emergency_disarm() is True      # without the bus thread
+        assert bus.emergency_frames == 1 and not bus.servo_torque
+        await asyncio.to_thread(bus.stop)
+        assert not bus.alive()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_memory_bus_with_a_missing_servo_fails_ready_and_reports_the_fault() -> None:
+    async def main() -> tuple[BusFault, BusFault]:
+        bus = _memory_bus(missing=frozenset({2}))
+        loop = asyncio.get_running_loop()
+        reported: asyncio.Future[BusFault] = loop.create_future()
+        bus.start(loop, on_state=lambda s, ts, e: None, on_fault=reported.set_result)
+        with pytest.raises(BusFault) as e:
+            await bus.ready
+        return e.value, await reported
+
+    raised, reported = asyncio.run(asyncio.wait_for(main(), 10))
+    assert (raised.fault, raised.device) == ("missing", 2)
+    assert reported is raised
