@@ -67,6 +67,7 @@ class _BusSlot:
     backoff: float = 0.5
     last_fault: str = ""
     handled_faults: int = 0
+    wedged_since: float | None = None  # monotonic; the thread would not stop
 
 
 def stall_limit(bus: Bus) -> float:
@@ -104,6 +105,9 @@ class Hardware:
     `joint_states`) that commands move the robot through."""
 
     BACKOFF_MAX = 30.0
+    #: seconds a faulted bus thread may stay wedged before `healthy()` turns
+    #: false, so systemd's watchdog restarts the process
+    WEDGED_LIMIT = 10.0
 
     def __init__(self, runtime: Runtime, robot: Robot, buses: Mapping[str, Bus]) -> None:
         self.runtime = runtime
@@ -213,10 +217,14 @@ class Hardware:
 
     def healthy(self) -> bool:
         """True while every bus thread is alive and ticking, or its failure is
-        known and being handled (marked down, restart scheduled). The daemon
-        feeds systemd's watchdog only while this holds."""
+        known and being handled (marked down, restart scheduled). A faulted
+        thread that stays wedged past `WEDGED_LIMIT` cannot be restarted in
+        this process, so that turns it false. The daemon feeds systemd's
+        watchdog only while this holds."""
         now = time.monotonic()
         for slot in self.slots.values():
+            if slot.wedged_since is not None and now - slot.wedged_since > self.WEDGED_LIMIT:
+                return False  # only a new process can get the port back
             if slot.faulted:
                 continue
             bus = slot.bus
@@ -318,8 +326,10 @@ class Hardware:
                 bus = slot.bus
                 await asyncio.to_thread(bus.stop, 1.0)
                 if bus.alive():  # wedged inside a call: never run two threads on one port
+                    slot.wedged_since = slot.wedged_since or time.monotonic()
                     log.error("bus %s: thread still wedged; not restarting yet", name)
                     continue
+                slot.wedged_since = None
                 slot.restarts += 1
                 log.info("bus %s: restarting (attempt %d)", name, slot.restarts)
                 if await self._start_bus(name, ready_timeout=5.0):

@@ -203,3 +203,16 @@ async def test_bus_that_does_not_open_cannot_be_armed(rig: Rig) -> None:
     assert not out.ok
     assert rig.runtime.state().safety == "disarmed"
     assert "down" in rig.hw.summary()
+
+
+@rig_test()
+async def test_a_bus_thread_wedged_past_the_limit_stops_feeding_systemd(rig: Rig) -> None:
+    """A faulted thread that will not stop cannot be restarted in-process: the
+    daemon must stop feeding systemd's watchdog so the process is restarted."""
+    rig.hw.WEDGED_LIMIT = 0.3
+    assert (await rig.run("arm")).ok
+    assert rig.hw.healthy()
+    rig.bus.stall_s = 2.0  # wedged well past the limit, then it comes back
+    await rig.until(lambda: not rig.hw.healthy(), timeout=3.0)
+    assert rig.runtime.state().safety == "disarmed"
+    await rig.until(lambda: rig.hw.healthy() and rig.bus.opened >= 2, timeout=5.0)
