@@ -176,3 +176,30 @@ def test_socket_path_resolution(monkeypatch: pytest.MonkeyPatch, tmp_path: Path)
     monkeypatch.setenv("BBD_SOCKET", "/x.sock")
     assert socket_path() == "/x.sock"
     assert socket_path("/y.sock") == "/y.sock"
+
+
+def test_watch_redraws_in_place_on_a_terminal(d: Daemon) -> None:
+    import os
+    import pty
+
+    env = daemon_env({"BBD_SOCKET": d.socket})
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([*_bbctl_cmd(), "watch", "test/chatter"], stdout=slave,
+                            stderr=subprocess.PIPE, env=env)
+    os.close(slave)
+    try:
+        seen = b""
+        deadline = time.monotonic() + 10
+        with d.client() as c:
+            # a second draw moves the cursor up over the first: ESC [ n F
+            while b"\x1b[" not in seen and time.monotonic() < deadline:
+                c.run("chatter", {"count": 1})
+                ready, _, _ = select.select([master], [], [], 0.2)
+                if ready:
+                    seen += os.read(master, 65536)
+        assert b"topic" in seen and b"test/chatter" in seen
+        assert b"\x1b[" in seen and b"F\x1b[J" in seen
+    finally:
+        proc.terminate()
+        proc.wait(5)
+        os.close(master)

@@ -3,15 +3,19 @@ activation, and `--sim` with real hardware plumbing (MuJoCo)."""
 
 from __future__ import annotations
 
+import json
 import os
+import select
+import signal
 import socket
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import pytest
-from bbd_itest import ROOT, Daemon
+from bbd_itest import ROOT, Daemon, daemon_env, wait_ready
 
 from bbctl.base import RpcError
 
@@ -81,15 +85,30 @@ def test_sim_lockstep_runs_the_example_robot(daemon_factory: Any) -> None:
             c.call("bus.scan", {"bus": "sim"})  # refused while armed
         assert e.value.kind in ("not_allowed", "invalid_params")
         assert c.disarm("test") == "disarmed"
+        # `bbctl joints --watch`, piped: one NDJSON line per reading
+        script = Path(sys.executable).parent / "bbctl"
+        cmd = [str(script)] if script.exists() else [sys.executable, "-m", "bbctl.cli"]
+        watcher = subprocess.Popen([*cmd, "joints", "--watch", "--json", "--rate", "50"],
+                                   stdout=subprocess.PIPE, env=daemon_env(
+                                       {"BBD_SOCKET": d.socket}))
+        try:
+            assert watcher.stdout is not None
+            line = b""
+            for _ in range(100):
+                c.call("sim.step", {"ticks": 1})
+                if select.select([watcher.stdout], [], [], 0.05)[0]:
+                    line = watcher.stdout.readline()
+                    break
+            reading = json.loads(line)
+            assert set(reading["joints"]) >= {"shoulder_pan", "gripper"}
+        finally:
+            watcher.terminate()
+            watcher.wait(5)
     assert d.stop() == 0
 
 
 @pytest.mark.skipif(not _has_mujoco(), reason="mujoco is not installed")
 def test_sighup_rebuilds_the_simulated_hardware(daemon_factory: Any) -> None:
-    import signal
-
-    from bbd_itest import wait_ready
-
     d: Daemon = daemon_factory(robot=ROOT / "etc" / "robots" / "so101.toml",
                                args=("--sim-lockstep",))
     c = d.client()
