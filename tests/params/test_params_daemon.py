@@ -9,6 +9,7 @@ import math
 import os
 import random
 import signal
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -235,3 +236,39 @@ def test_bbctl_params(daemon_factory: Any, state_dir: Path) -> None:
     assert r.returncode != 0 and "above max" in r.stderr + r.stdout
     r = bbctl("params", "get", "nope")
     assert r.returncode != 0 and "unknown" in r.stderr + r.stdout
+
+
+def test_a_reload_keeps_values_that_still_fit(daemon_factory: Any, state_dir: Path,
+                                             tmp_path: Path) -> None:
+    from bbd_itest import wait_ready
+    from conftest import PARAMS_ROBOT
+
+    robot = tmp_path / "ptest.toml"
+    text = PARAMS_ROBOT.read_text()
+    robot.write_text(text)
+    d = daemon_factory(state_dir, robot=robot)
+    c = d.client()
+    c.connect()
+    c.params_set("motion.gain", 1.5)
+    c.params_set("counter.count", 12)
+    # the new robot file narrows gain and adds a parameter
+    old = "min = 0.5\nmax = 2.0"
+    assert old in text
+    robot.write_text(text.replace(old, "min = 0.5\nmax = 1.2") + textwrap.dedent("""
+        [parameters.motion.extra]
+        type = "int"
+        default = 7
+        """))
+    before = d.notify.messages[-1]
+    d.send_signal(signal.SIGHUP)
+    reloading = d.notify.wait_for("RELOADING=1", timeout=10, after=before)
+    wait_ready(d, 20, after=reloading)
+    assert "reloaded" in d.logs()
+    assert c.params_get("counter.count") == 12
+    assert c.params_get("motion.gain") == 1.0  # 1.5 no longer fits: the default
+    assert c.params_get("motion.extra") == 7
+    assert "motion.gain" in d.logs() and "no longer fits" in d.logs()
+    c.params_set("motion.extra", 8)
+    c.close()
+    assert d.stop() == 0
+    assert file_values(state_dir)["motion.extra"] == 8
