@@ -70,8 +70,8 @@ from dynamixel_sdk import (
 )
 
 from bbd.config import BusConfig
-from bbd.errors import BusFault
-from drivers.base import Actuator, Bus, Sample
+from bbd.errors import BbdError, BusFault, ErrorKind
+from drivers.base import Actuator, BindableRegister, Bus, Sample
 from drivers.dynamixel import codec
 from drivers.dynamixel.table import (
     ALERT_BIT,
@@ -85,6 +85,7 @@ from drivers.dynamixel.table import (
     POSITION_MODES,
     STATE_SIZE,
     STATE_START,
+    Area,
     ModelSpec,
     OperatingMode,
     Reg,
@@ -104,6 +105,18 @@ _PORT_GONE = (OSError, termios.error, serial.SerialException)
 #: ids a full scan pings (0..252; 253-255 are reserved or broadcast)
 ALL_IDS = range(0, codec.MAX_ID + 1)
 #: seconds between background polls of one servo's Hardware Error Status
+#: registers a robot-file parameter may be bound to: name -> (register, max raw value,
+#: doc). EEPROM-area ones need torque off (the servo refuses them otherwise). RAM
+#: values reset on reboot and power-up; bbd writes them again when the bus comes up.
+BOUND_REGISTERS: dict[str, tuple[Reg, int, str]] = {
+    "position_p_gain": (Reg.POSITION_P_GAIN, 16383, "position loop P gain (KPP)"),
+    "position_i_gain": (Reg.POSITION_I_GAIN, 16383, "position loop I gain (KPI)"),
+    "position_d_gain": (Reg.POSITION_D_GAIN, 16383, "position loop D gain (KPD)"),
+    "velocity_p_gain": (Reg.VELOCITY_P_GAIN, 16383, "velocity loop P gain"),
+    "velocity_i_gain": (Reg.VELOCITY_I_GAIN, 16383, "velocity loop I gain"),
+    "velocity_limit": (Reg.VELOCITY_LIMIT, 1023, "top speed, 0.229 rpm"),
+}
+
 HW_POLL_INTERVAL = 1.0
 
 
@@ -200,6 +213,11 @@ class DynamixelBus(Bus):
     """X-series servos on one port. See the module doc."""
 
     driver = "dynamixel"
+    bindable = {
+        name: BindableRegister(name, 0, top, needs_torque_off=reg.value.area is Area.EEPROM,
+                               doc=doc)
+        for name, (reg, top, doc) in BOUND_REGISTERS.items()
+    }
 
     def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
         super().__init__(name, config, actuators)
@@ -692,6 +710,43 @@ class DynamixelBus(Bus):
         self._record_hardware(servo_id, self._read(servo_id, Reg.HARDWARE_ERROR_STATUS,
                                                    check=False))
         return self._info(servo_id, got[0])
+
+    def apply_param(self, actuator: str, register: str, value: int) -> None:
+        """Write a bound parameter to one servo's register and read it back.
+        EEPROM-area registers are refused while torque is on.
+
+        Example::
+
+            await bus.call(lambda: bus.apply_param("elbow", "position_p_gain", 640))
+        """
+        act = next((a for a in self.actuators if a.name == actuator), None)
+        bound = BOUND_REGISTERS.get(register)
+        if act is None or bound is None:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {self.name}: no register "
+                           f"{register!r} of actuator {actuator!r}", argument="register",
+                           reason="unknown register", bus=self.name)
+        reg, top, _doc = bound
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"{register}: {value!r} is outside "
+                           f"0..{top}", argument="value", reason="out of range", min=0, max=top)
+        if reg.value.area is Area.EEPROM and self.torque_on:
+            raise BbdError(ErrorKind.NOT_ALLOWED, f"{register} of {actuator} needs torque "
+                           "off", current_state="armed", allowed_states=["disarmed"])
+        what = f"write {register}={value}"
+        writers = {2: "write2ByteTxRx", 4: "write4ByteTxRx"}
+        for attempt in range(self.config.retries + 1):
+            result, error = self._io(what, lambda: getattr(self.ph, writers[reg.size])(
+                self.port, act.id, reg.address, value), act.id)
+            if result == COMM_SUCCESS:
+                self._check_status(what, act.id, error)
+                break
+            fault = self._comm_fault(what, result, act.id)
+            if not fault.transient or attempt == self.config.retries:
+                raise fault
+        got = self._read(act.id, reg, f"read back {register}")
+        if got != value:
+            raise BusFault(self.name, f"id {act.id} ({actuator}) kept {register} = {got}, "
+                           f"not {value}", device=act.id, fault="write")
 
     def _refuse_while_armed(self, what: str) -> None:
         # a scan outlasts the servos' bus watchdog; a reboot drops one joint

@@ -111,3 +111,44 @@ def test_a_failed_write_keeps_the_old_value() -> None:
             assert e.value.data["actuator"] == "elbow"
             assert store.get("servo.elbow_d") == 32
     run(main())
+
+
+DXL_ROBOT = load_robot(ARM_ROBOT.with_name("arm_dxl.toml"))
+
+
+def test_dynamixel_gains_and_limits() -> None:
+    from drivers.dynamixel.emulator import DynamixelChain
+    from drivers.dynamixel.table import Reg as DReg
+
+    async def main() -> None:
+        runtime = Runtime(DXL_ROBOT)
+        await runtime.start()
+        hw = await build_hardware(runtime, DXL_ROBOT, emulate=True)
+        runtime.actuation = hw
+        store = ParamStore(DXL_ROBOT, runtime.pubsub, runtime.safety, None)
+        await store.start()
+        try:
+            await hw.start()
+            chain = hw.emulators[0].chain
+            assert isinstance(chain, DynamixelChain)
+            store.attach(HardwareTarget(hw))
+            assert await store.apply_all() == 3
+            assert [chain.register(i, DReg.POSITION_P_GAIN) for i in (1, 2)] == [640, 640]
+            assert chain.register(2, DReg.VELOCITY_LIMIT) == 300
+            await runtime.safety.arm()
+            await store.set("servo.kp", 900)  # a RAM register: fine while armed
+            assert [chain.register(i, DReg.POSITION_P_GAIN) for i in (1, 2)] == [900, 900]
+            with pytest.raises(BbdError) as e:
+                await store.set("servo.velocity_limit", 200)
+            assert e.value.kind is ErrorKind.NOT_ALLOWED
+            assert chain.register(2, DReg.VELOCITY_LIMIT) == 300
+            await runtime.safety.disarm("test")
+            await store.set("servo.velocity_limit", 200)
+            assert chain.register(2, DReg.VELOCITY_LIMIT) == 200
+        finally:
+            await store.close()
+            await runtime.shutdown()
+            await hw.stop()
+            for em in hw.emulators:
+                em.stop()
+    run(main())
