@@ -75,11 +75,12 @@ def test_sim_lockstep_runs_the_example_robot(daemon_factory: Any) -> None:
     with d.client() as c:
         info = c.info()
         assert info.robot == "so101" and info.simulation == "mujoco lockstep"
-        joints = c.joints()
-        assert "shoulder_pan" in joints
-        assert c.execute_wait("arm").ok
+        # (right after READY the first reading may still be on its way from the
+        # bus thread; in lockstep a step makes one)
         step = c.call("sim.step", {"ticks": 5})
         assert step["ticks"] == 5
+        assert "shoulder_pan" in c.joints()
+        assert c.execute_wait("arm").ok
         assert "hardware" in c.stats()
         with pytest.raises(RpcError) as e:
             c.call("bus.scan", {"bus": "sim"})  # refused while armed
