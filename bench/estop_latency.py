@@ -19,8 +19,8 @@ them, and they are refused while disarming: that is expected).
 
 Goal: under 5 ms p99.
 
-    python bench/estop_latency.py            # ~40 s: 300 repetitions idle + loaded
-    python bench/estop_latency.py --quick    # ~10 s: 60 + 60
+    python bench/estop_latency.py            # ~50 s: 300 idle, up to 150 in 30 s loaded
+    python bench/estop_latency.py --quick    # ~15 s
     python bench/estop_latency.py -n 2000 --rate 500
 """
 
@@ -94,8 +94,10 @@ async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
             "arm_failures": arm_failures, "load": load_avg()}
 
 
-def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool
-             ) -> dict[str, Any]:
+def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
+             window: float = 30.0) -> dict[str, Any]:
+    """`n` e-stops; loaded: as many of `n` as fit in the load's `window` seconds
+    (under load one arm + e-stop cycle takes 0.1-0.3 s here)."""
     if not loaded:
         res = asyncio.run(estops(rig, daemon.socket, n, rate))
         res["cmd_rate"] = 0.0
@@ -108,8 +110,7 @@ def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool
         try:
             started.set()
             box.append(in_client_process("commands", daemon.pid, path=daemon.socket,
-                                         clients=16, depth=16, warmup=1.0,
-                                         window=max(3.0, n * 0.03)))
+                                         clients=16, depth=16, warmup=1.0, window=window))
         finally:
             done.set()
 
@@ -126,19 +127,23 @@ def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("-n", type=int, default=300, help="repetitions per case")
-    ap.add_argument("--quick", action="store_true", help="~10 s: 60 repetitions per case")
+    ap.add_argument("-n", type=int, default=300, help="repetitions idle")
+    ap.add_argument("--loaded-n", type=int, default=150, help="repetitions under load, at most")
+    ap.add_argument("--load-window", type=float, default=30.0,
+                    help="seconds of RPC load (the loaded repetitions stop with it)")
+    ap.add_argument("--quick", action="store_true", help="~15 s: 60 repetitions idle, "
+                    "6 s of load")
     ap.add_argument("--rate", type=float, default=100.0, help="bus rate_hz")
     ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
     a = ap.parse_args(argv)
-    n = 60 if a.quick else a.n
+    n, n_loaded, window = (60, 60, 6.0) if a.quick else (a.n, a.loaded_n, a.load_window)
     header("E-stop latency (safety.disarm -> torque-off frame)",
            __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
     rows = []
     worst = 0.0
     with FeetechRig.start(rate_hz=a.rate) as rig, Daemon.start(rig.robot, loop=a.loop) as d:
         for loaded in (False, True):
-            r = run_case(rig, d, n, a.rate, loaded)
+            r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window)
             w, ans = r["wire"], r["answer"]
             worst = max(worst, w.p99)
             rows.append([f"{a.rate:g} Hz", f"loaded ({r['cmd_rate']:,.0f} cmd/s)" if loaded

@@ -14,8 +14,9 @@ For each loop type (uvloop and asyncio by default), in the same run:
 One lean client (same loop type, one request in flight) measures them all
 round robin (one sample of each in turn, after a warm-up, so load from other
 users of the machine hits all alike); p50/p99/max in µs and the ratio of each
-p50 to the floor's p50. The daemon runs the bench robot
-``bench/robots/noop.toml`` at its default log level (info).
+p50 to the floor's p50; also the 1st percentile and its ratio, which a
+shared machine's scheduling noise disturbs least. The daemon runs the bench
+robot ``bench/robots/noop.toml`` at its default log level (info).
 Goal: execute+wait p50 within 3x of the floor.
 
     python bench/rpc_latency.py              # ~30 s: 10000 samples each, both loops
@@ -48,7 +49,9 @@ from benchlib import (
 NOOP = {"command": "noop", "wait": True}
 
 
-async def measure(daemon_sock: str, floor_sock: str, n: int) -> dict[str, Dist]:
+async def measure(daemon_sock: str, floor_sock: str, n: int, low: dict[str, float]
+                  ) -> dict[str, Dist]:
+    """Latency distributions by name; `low` receives each one's 1st percentile."""
     floor = await RawClient.connect(floor_sock)
     d = await RawClient.connect(daemon_sock)
     await d.call("hello", {"client": "bench"})
@@ -87,6 +90,8 @@ async def measure(daemon_sock: str, floor_sock: str, n: int) -> dict[str, Dist]:
             await fn()
             samples[name].append((clock() - t0) / 1e3)
     out = {k: Dist.of(v) for k, v in samples.items()}
+    for k, v in samples.items():
+        low[k] = sorted(v)[len(v) // 100]
     out["_polls"] = Dist.of([polls[0] / n])
     floor.close()
     d.close()
@@ -112,19 +117,21 @@ def main(argv: list[str] | None = None) -> int:
         with EchoServer.start(loop) as floor, \
                 Daemon.start(robot, loop=loop, directory=d, log_level=a.log_level) as daemon:
             t0 = time.monotonic()
-            res = run(measure(daemon.socket, floor.socket, n), loop)
+            low: dict[str, float] = {}
+            res = run(measure(daemon.socket, floor.socket, n, low), loop)
             took = time.monotonic() - t0
         base = res["floor"].p50
         for name in ("floor", "ping", "execute+wait", "execute, await", "execute, yield poll"):
             r = res[name]
-            rows.append([loop, name, f"{r.p50:.0f}", f"{r.p99:.0f}", f"{r.max:.0f}",
-                         f"{r.p50 / base:.2f}x", load_avg()])
+            rows.append([loop, name, f"{low[name]:.0f}", f"{r.p50:.0f}", f"{r.p99:.0f}",
+                         f"{r.max:.0f}", f"{r.p50 / base:.2f}x",
+                         f"{low[name] / low['floor']:.2f}x", load_avg()])
         ratio = res["execute+wait"].p50 / base
         verdicts.append(f"{loop}: execute+wait p50 = {ratio:.2f}x the floor "
                         f"({'MET' if ratio <= 3 else 'NOT MET'}: goal <= 3x); "
                         f"yield polls per outcome {res['_polls'].p50:.2f}; {took:.1f} s")
-    print(table(["loop", "round trip", "p50 us", "p99 us", "max us", "p50 / floor", "load"],
-                rows))
+    print(table(["loop", "round trip", "p1 us", "p50 us", "p99 us", "max us", "p50 / floor",
+                 "p1 / floor", "load"], rows))
     print()
     for v in verdicts:
         print(v)

@@ -11,7 +11,9 @@ Three axes, each a fresh real daemon, load from a separate client process
    connection) on the bench rig's Feetech bus at 100 Hz (six emulated STS3215
    on a pty in this process), with a ``ping`` probe on a connection of its own.
 
-For 1 and 2: completed commands/s and the round trip of each (p50/p99).
+For 1 and 2: completed commands/s (and per daemon CPU-second: what one core
+would do, steadier than the raw rate on a shared machine) and the round trip
+of each (p50/p99).
 For 3: events/s delivered and the ping probe's round trip. The daemon's CPU
 over each window is read from /proc (100 % = one core), the client process's
 from its own process time (when it nears 100 %, the client is the limit).
@@ -58,7 +60,10 @@ def commands_axis(steps: list[int], warmup: float, window: float, clients_axis: 
                                   clients=clients, depth=depth, warmup=warmup, window=window)
             r = w.result
             rows.append(["clients" if clients_axis else "commands in flight", n,
-                         f"{clients} x {depth}", f"{r['completed'] / r['seconds']:,.0f} cmd/s",
+                         f"{clients} x {depth}",
+                         f"{r['completed'] / r['seconds']:,.0f} cmd/s ("
+                         f"{r['completed'] / r['seconds'] / max(w.daemon_cpu, 1e-9):,.0f}"
+                         " per CPU-s)",
                          f"{fmt_us(r['rtt_p50'])} / {fmt_us(r['rtt_p99'])}",
                          f"{w.daemon_cpu * 100:.0f} %",
                          f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",

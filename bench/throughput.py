@@ -8,7 +8,9 @@
    Each client count runs on a fresh daemon. The clients run in a separate
    process (spawned, uvloop) so they do not share the daemon's interpreter;
    the daemon's CPU over the same window is read from /proc (100 % = one
-   core).
+   core). "per daemon CPU-second" = commands/s / daemon CPU: what one core
+   would do, a figure that holds even when other users of a shared machine
+   take part of the daemon's core.
 2. Sustained: 16 clients on one daemon for `--sustained` windows in a row,
    with the default ``result_ttl`` (300 s: every Outcome stays retained) and
    with 1 s: commands/s, RSS and retained outcomes after each window.
@@ -50,12 +52,12 @@ from benchlib import (
 
 
 def commands(loop: str, clients: list[int], depth: int, warmup: float, window: float,
-             log_level: str) -> tuple[list[list[Any]], dict[int, float]]:
+             log_level: str) -> tuple[list[list[Any]], dict[int, tuple[float, float]]]:
     """One fresh daemon per client count: finished outcomes are retained for
     `result_ttl` (300 s), and a daemon that already holds many runs slower
     (see `sustained`), which would penalise whichever step runs last."""
     rows: list[list[Any]] = []
-    rates: dict[int, float] = {}
+    rates: dict[int, tuple[float, float]] = {}
     for n in clients:
         d = workdir()
         with Daemon.start(robot_file("noop.toml", d), loop=loop, directory=d,
@@ -64,8 +66,9 @@ def commands(loop: str, clients: list[int], depth: int, warmup: float, window: f
                                   depth=depth, warmup=warmup, window=window)
         r = w.result
         rate = r["completed"] / r["seconds"]
-        rates[n] = rate
+        rates[n] = (rate, rate / w.daemon_cpu if w.daemon_cpu > 0 else float("nan"))
         rows.append([loop, n, depth, f"{rate:,.0f}",
+                     f"{rate / w.daemon_cpu:,.0f}" if w.daemon_cpu > 0 else "-",
                      f"{r['rtt_p50'] / 1e3:.2f} / {r['rtt_p99'] / 1e3:.2f}",
                      f"{w.daemon_cpu * 100:.0f} %",
                      f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
@@ -91,8 +94,11 @@ def sustained(windows: int, depth: int, window: float, log_level: str) -> list[l
                                       depth=depth, warmup=0.2, window=window)
                 r = w.result
                 st = call_once(daemon.socket, "stats")
+                rate = r["completed"] / r["seconds"]
                 rows.append(["300 s (default)" if ttl is None else f"{ttl:g} s", i + 1,
-                             f"{r['completed'] / r['seconds']:,.0f}", f"{rss0:.0f}",
+                             f"{rate:,.0f}",
+                             f"{rate / w.daemon_cpu:,.0f}" if w.daemon_cpu > 0 else "-",
+                             f"{rss0:.0f}",
                              f"{rss_mb(daemon.pid):.0f}", st["runtime"]["retained_outcomes"],
                              load_avg()])
     return rows
@@ -167,11 +173,13 @@ def main(argv: list[str] | None = None) -> int:
     for loop in loops:
         r, rates = commands(loop, [1, 4, 16], a.depth, warmup, window, a.log_level)
         rows += r
-        best = rates[16]
-        verdicts.append(f"{loop}: {best:,.0f} commands/s with 16 clients "
+        best, per_cpu = rates[16]
+        verdicts.append(f"{loop}: {best:,.0f} commands/s with 16 clients, "
+                        f"{per_cpu:,.0f} per daemon CPU-second "
                         f"({'MET' if best >= 20_000 else 'NOT MET'}: goal >= 20,000)")
     print("## Commands (execute+wait of a no-op)\n")
-    print(table(["loop", "clients", "depth", "commands/s", "round trip p50/p99 ms",
+    print(table(["loop", "clients", "depth", "commands/s", "per daemon CPU-second",
+                 "round trip p50/p99 ms",
                  "daemon CPU", "client CPU", "errors", "load"], rows))
     print()
     for v in verdicts:
@@ -180,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if n_sustained:
         print("## Sustained load: 16 clients, one daemon, windows in a row\n")
-        print(table(["result_ttl", "window", "commands/s", "RSS MiB at start",
+        print(table(["result_ttl", "window", "commands/s", "per daemon CPU-s",
+                     "RSS MiB at start",
                      "RSS MiB after", "retained outcomes", "load"],
                     sustained(n_sustained, a.depth, window, a.log_level)))
         print()
