@@ -152,3 +152,32 @@ def test_dynamixel_gains_and_limits() -> None:
             for em in hw.emulators:
                 em.stop()
     run(main())
+
+
+def test_a_bus_that_comes_back_gets_its_bound_values_again() -> None:
+    from bbd.messages import BusState, BusStatus
+
+    async def main() -> None:
+        async with arm_rig() as (runtime, store, chain):
+            await store.apply_all()
+            await store.set("servo.p_gain", 44)
+            store.watch_buses()
+            ups = runtime.pubsub.subscribe(["bus", "arm"], [BusStatus])
+            target = store.target
+            assert isinstance(target, HardwareTarget)
+            link = next(e for e in target.hardware.emulators if e.chain is chain)
+            # the adapter is pulled and the servos lose power: gains back to 32
+            link.unplug()
+            for i in (1, 2):
+                chain.set(i, Reg.P_GAIN, 32)
+            deadline = asyncio.get_running_loop().time() + 10
+            while True:  # the bus faults (unplugged), then keeps retrying
+                msg = await asyncio.wait_for(ups.get(), 10)
+                if msg.payload.state is BusState.DOWN:
+                    break
+            link.replug()
+            while [chain.get(i, Reg.P_GAIN) for i in (1, 2)] != [44, 44]:
+                assert asyncio.get_running_loop().time() < deadline, "gains not re-applied"
+                await asyncio.sleep(0.02)
+            assert runtime.safety.state.value == "disarmed"
+    run(main())
