@@ -1,7 +1,8 @@
 """Scaling: latency and throughput as commands, clients and subscriptions grow 10x.
 
-Three axes, each a fresh real daemon, load from a separate client process
-(spawned, uvloop), `--window` seconds per step after a warm-up:
+Three axes, a fresh real daemon for each step of the first two and one for
+the third, load from a separate client process (spawned, uvloop), `--window`
+seconds per step after a warm-up:
 
 1. commands in flight: 1, 10, 100, 1000 ``execute``+wait of a no-op kept in
    flight, spread over as few connections as the daemon's per-connection
@@ -47,28 +48,29 @@ def fmt_us(v: float) -> str:
 
 def commands_axis(steps: list[int], warmup: float, window: float, clients_axis: bool
                   ) -> list[list[Any]]:
+    """One fresh daemon per step: retained outcomes (`result_ttl`) slow a
+    daemon down as they pile up, which would penalise the later steps."""
     rows: list[list[Any]] = []
-    d = workdir()
-    with Daemon.start(robot_file("noop.toml", d), directory=d) as daemon:
-        for n in steps:
-            if clients_axis:
-                clients, depth = n, 1
-            else:
-                clients = max(1, math.ceil(n / 50))
-                depth = n // clients
+    for n in steps:
+        if clients_axis:
+            clients, depth = n, 1
+        else:
+            clients = max(1, math.ceil(n / 50))
+            depth = n // clients
+        d = workdir()
+        with Daemon.start(robot_file("noop.toml", d), directory=d) as daemon:
             w = in_client_process("commands", daemon.pid, path=daemon.socket,
                                   clients=clients, depth=depth, warmup=warmup, window=window)
-            r = w.result
-            rows.append(["clients" if clients_axis else "commands in flight", n,
-                         f"{clients} x {depth}",
-                         f"{r['completed'] / r['seconds']:,.0f} cmd/s ("
-                         f"{r['completed'] / r['seconds'] / max(w.daemon_cpu, 1e-9):,.0f}"
-                         " per CPU-s)",
-                         f"{fmt_us(r['rtt_p50'])} / {fmt_us(r['rtt_p99'])}",
-                         f"{w.daemon_cpu * 100:.0f} %",
-                         f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
-                         ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "none",
-                         load_avg()])
+        r = w.result
+        rate = r["completed"] / r["seconds"]
+        rows.append(["clients" if clients_axis else "commands in flight", n,
+                     f"{clients} x {depth}",
+                     f"{rate:,.0f} cmd/s ({rate / max(w.daemon_cpu, 1e-9):,.0f} per CPU-s)",
+                     f"{fmt_us(r['rtt_p50'])} / {fmt_us(r['rtt_p99'])}",
+                     f"{w.daemon_cpu * 100:.0f} %",
+                     f"{r['client_cpu_s'] / r['seconds'] * 100:.0f} %",
+                     ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "none",
+                     load_avg()])
     return rows
 
 
