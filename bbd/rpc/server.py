@@ -241,12 +241,19 @@ class Connection(asyncio.Protocol):
         await self._writable.wait()
 
     def send(self, obj: Any) -> None:
+        """Encode and write one frame (raises if `obj` cannot be encoded)."""
         if self.closed or self.transport is None or self.transport.is_closing():
             return
         self.transport.write(encode_frame(schema.encode(obj)))
 
     def send_result(self, req_id: int, result: Any) -> None:
-        self.send(schema.ResultResponse(id=req_id, result=result))
+        try:
+            self.send(schema.ResultResponse(id=req_id, result=result))
+        except (TypeError, ValueError, msgspec.EncodeError) as e:
+            # a handler's value msgpack cannot carry (a set, a numpy scalar...)
+            log.error("answer to request %d cannot be encoded: %s", req_id, e)
+            self.send_error(req_id, BbdError(
+                ErrorKind.INTERNAL, f"the result cannot be encoded: {e}", reason=str(e)))
 
     def send_error(self, req_id: int | None, err: BbdError) -> None:
         self.server.counters_errors[err.kind_name] += 1
@@ -706,7 +713,12 @@ class Server:
                     payload=payload,
                     dropped=dropped,
                 )
-                conn.send(event)
+                try:
+                    conn.send(event)
+                except (TypeError, ValueError, msgspec.EncodeError) as e:
+                    log.error("event on %s cannot be encoded, skipped: %s",
+                              "/".join(msg.topic), e)
+                    continue
                 self.counters["events_sent"] += 1
                 self.counters["events_dropped"] += dropped
         except (EOFError, StopAsyncIteration, asyncio.CancelledError):

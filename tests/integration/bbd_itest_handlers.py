@@ -55,3 +55,14 @@ async def stubborn(goal: dict[str, Any], ctx: Context) -> Any:
             await asyncio.sleep(3600)
         except asyncio.CancelledError:
             continue
+
+
+class _Opaque:
+    """Something msgpack cannot carry."""
+
+
+async def opaque(goal: dict[str, Any], ctx: Context) -> Any:
+    """Return a value the wire cannot encode; publish one too, then a good one."""
+    ctx.publish(["test", "opaque"], _Opaque())
+    ctx.publish(["test", "opaque"], Text(text="after"))
+    return _Opaque()

@@ -103,6 +103,16 @@ def test_run_returns_the_value_and_failures_raise(c: SyncClient) -> None:
     assert "exploded" in out.error.message
 
 
+def test_values_the_wire_cannot_carry_are_errors_not_silence(c: SyncClient) -> None:
+    sub = c.subscribe(["test", "opaque"])
+    out = c.execute_wait("opaque")
+    assert not out.ok and out.error is not None and out.error.kind == "crashed"
+    ev = sub.next(timeout=5)  # the unencodable event is skipped, the next one arrives
+    assert ev is not None and ev.payload["text"] == "after"
+    sub.close()
+    c.ping()
+
+
 # --------------------------------------------------------------------------- executions
 
 
