@@ -290,3 +290,69 @@ def test_without_a_store_commands_see_the_defaults() -> None:
         assert out.value == {"motion.speed": 1.0, "motion.other": 0}
         await runtime.shutdown()
     run(main())
+
+
+def test_write_atomic_syncs_the_data_before_the_rename_and_the_dir_after(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    import os
+
+    import bbd.params
+
+    path = tmp_path / "new" / "params-x.json"
+    calls: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        import stat
+
+        calls.append("fsync dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "fsync file")
+        real_fsync(fd)
+
+    def replace(src: Any, dst: Any) -> None:
+        calls.append("replace")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(bbd.params.os, "fsync", fsync)
+    monkeypatch.setattr(bbd.params.os, "replace", replace)
+    write_atomic(path, b"one")
+    # the new directory's entry, the data, the rename, the rename's directory entry
+    assert calls == ["fsync dir", "fsync file", "replace", "fsync dir"]
+    assert path.read_bytes() == b"one"
+
+
+@pytest.mark.parametrize("fail_at", ["write", "fsync", "replace"])
+def test_a_write_cut_short_leaves_the_old_file(tmp_path: Path, monkeypatch: Any,
+                                               fail_at: str) -> None:
+    import os
+
+    import bbd.params
+
+    path = tmp_path / "params-x.json"
+    write_atomic(path, b"old")
+
+    def boom(*a: Any, **k: Any) -> None:
+        raise OSError(28, "No space left on device")
+
+    if fail_at == "write":
+        real_fdopen = os.fdopen
+
+        class Full:
+            def __init__(self, f: Any) -> None:
+                self.f = f
+
+            def __enter__(self) -> Any:
+                self.f.write = boom
+                return self.f
+
+            def __exit__(self, *exc: Any) -> None:
+                self.f.close()
+
+        monkeypatch.setattr(bbd.params.os, "fdopen", lambda fd, mode: Full(real_fdopen(fd,
+                                                                                       mode)))
+    else:
+        monkeypatch.setattr(bbd.params.os, fail_at, boom)
+    with pytest.raises(OSError):
+        write_atomic(path, b"new")
+    monkeypatch.undo()
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["params-x.json"]  # no temp file left
