@@ -296,7 +296,6 @@ def test_write_atomic_syncs_the_data_before_the_rename_and_the_dir_after(
         tmp_path: Path, monkeypatch: Any) -> None:
     import os
 
-    import bbd.params
 
     path = tmp_path / "new" / "params-x.json"
     calls: list[str] = []
@@ -312,8 +311,8 @@ def test_write_atomic_syncs_the_data_before_the_rename_and_the_dir_after(
         calls.append("replace")
         real_replace(src, dst)
 
-    monkeypatch.setattr(bbd.params.os, "fsync", fsync)
-    monkeypatch.setattr(bbd.params.os, "replace", replace)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
     write_atomic(path, b"one")
     # the new directory's entry, the data, the rename, the rename's directory entry
     assert calls == ["fsync dir", "fsync file", "replace", "fsync dir"]
@@ -325,7 +324,6 @@ def test_a_write_cut_short_leaves_the_old_file(tmp_path: Path, monkeypatch: Any,
                                                fail_at: str) -> None:
     import os
 
-    import bbd.params
 
     path = tmp_path / "params-x.json"
     write_atomic(path, b"old")
@@ -347,10 +345,10 @@ def test_a_write_cut_short_leaves_the_old_file(tmp_path: Path, monkeypatch: Any,
             def __exit__(self, *exc: Any) -> None:
                 self.f.close()
 
-        monkeypatch.setattr(bbd.params.os, "fdopen", lambda fd, mode: Full(real_fdopen(fd,
+        monkeypatch.setattr(os, "fdopen", lambda fd, mode: Full(real_fdopen(fd,
                                                                                        mode)))
     else:
-        monkeypatch.setattr(bbd.params.os, fail_at, boom)
+        monkeypatch.setattr(os, fail_at, boom)
     with pytest.raises(OSError):
         write_atomic(path, b"new")
     monkeypatch.undo()
