@@ -610,17 +610,18 @@ class Daemon:
             self.notifier.stopping()
         if self.server is not None:
             self.server.stop_accepting()
-        if self.runtime is not None:
-            try:
-                await self.runtime.shutdown()  # cancels every command, disarms
-            except Exception:
-                log.exception("runtime shutdown failed")
-        if self.params is not None:
-            try:
-                await self.params.close()  # the last value set is on disk
-            except Exception:
-                log.exception("saving the parameters failed")
-        await self._stop_hardware()
+        async with self._stop_budget():
+            if self.runtime is not None:
+                try:
+                    await self.runtime.shutdown()  # cancels every command, disarms
+                except Exception:
+                    log.exception("runtime shutdown failed")
+            if self.params is not None:
+                try:
+                    await self.params.close()  # the last value set is on disk
+                except Exception:
+                    log.exception("saving the parameters failed")
+            await self._stop_hardware()
         if self.server is not None:
             await self.server.close(grace=1.0)
         for t in list(self._tasks):
@@ -629,6 +630,15 @@ class Daemon:
             await asyncio.gather(*self._tasks, return_exceptions=True)
         if self.notifier is not None:
             self.notifier.close()
+
+    def _stop_budget(self) -> contextlib.AbstractAsyncContextManager[None]:
+        """While disarming and stopping buses, ask systemd for more time than
+        TimeoutStopSec (disarm hooks are bounded by their own timeouts)."""
+        if self.notifier is None or self.hardware is None:
+            return contextlib.nullcontext()
+        from bbd.systemd import extend_timeout_while
+
+        return extend_timeout_while(self.notifier, 5.0, limit=30.0)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)

@@ -106,6 +106,9 @@ def test_sim_lockstep_runs_the_example_robot(daemon_factory: Any) -> None:
             watcher.terminate()
             watcher.wait(5)
     assert d.stop() == 0
+    # with hardware, the stop asks the service manager for time to disarm
+    stopping = d.notify.wait_for("STOPPING=1", timeout=1)
+    d.notify.wait_for("EXTEND_TIMEOUT_USEC=", timeout=1, after=stopping)
 
 
 @pytest.mark.skipif(not _has_mujoco(), reason="mujoco is not installed")
