@@ -653,14 +653,21 @@ class ParamStore:
         if stored:
             log.info("parameters: loaded %d value(s) from %s", len(self._overrides), self.path)
 
-    async def close(self) -> None:
-        """Write what is pending, stop the writer; later sets are `unavailable`."""
+    async def close(self, timeout: float = 5.0) -> None:
+        """Write what is pending (waiting at most `timeout` seconds: a hung
+        disk must not keep the daemon from stopping), stop the writer; later
+        sets are `unavailable`."""
         self._closed = True
         if self._bus_sub is not None:
             self._bus_sub.close()
             self._bus_sub = None
-        with contextlib.suppress(BbdError):
-            await self.flush()
+        try:
+            await asyncio.wait_for(self.flush(), timeout)
+        except BbdError:
+            pass  # logged by the writer
+        except TimeoutError:
+            log.error("parameters: saving %s did not finish in %g s; the last change may "
+                      "be lost", self.path, timeout)
         if self._writer is not None:
             self._writer.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -354,3 +354,28 @@ def test_a_write_cut_short_leaves_the_old_file(tmp_path: Path, monkeypatch: Any,
     monkeypatch.undo()
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["params-x.json"]  # no temp file left
+
+
+def test_close_does_not_wait_forever_for_a_hung_disk(state_dir: Path, monkeypatch: Any,
+                                                     caplog: Any) -> None:
+    import threading
+
+    import bbd.params
+
+    release = threading.Event()
+
+    def hung(path: Path, data: bytes) -> None:
+        release.wait(10)
+
+    monkeypatch.setattr(bbd.params, "write_atomic", hung)
+
+    async def main() -> None:
+        store = await started(state_dir, coalesce=0)
+        await store.set("counter.count", 1)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await store.close(timeout=0.2)
+        assert loop.time() - t0 < 2.0
+        release.set()
+    run(main())
+    assert any("did not finish" in r.getMessage() for r in caplog.records)
