@@ -1,0 +1,161 @@
+"""Every load error docs/robot-file.md shows is what the loader says today:
+each case mutates one small valid robot file, loads it, and the message must
+match the page's line verbatim (and the line must be on the page)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from bbd.config import load_daemon_config_text, load_robot_text
+from bbd.errors import ConfigError
+
+PAGE = (Path(__file__).resolve().parents[2] / "docs" / "robot-file.md").read_text()
+
+BASE = '''name = "r"
+[categories.motion]
+concurrency_limit = 1
+[commands.arm]
+handler = "bbd.commands:Arm"
+allowed_states = ["disarmed"]
+[commands.move_to]
+handler = "bbd.commands:MoveTo"
+category = "motion"
+[links.base]
+[links.arm]
+[joints.j]
+type = "revolute"
+parent = "base"
+child = "arm"
+limit = { lower = "-90 deg", upper = "90 deg" }
+[buses.b]
+driver = "feetech"
+port = "/dev/ttyUSB0"
+[actuators.j]
+bus = "b"
+joint = "j"
+id = 1
+'''
+TOLERANCE = '[commands.move_to.arguments.tolerance]\ntype = "float"\n'
+SECOND_JOINT = ('[joints.k]\ntype = "revolute"\nparent = "arm"\nchild = "hand"\n'
+                '[actuators.k]\nbus = "b"\njoint = "k"\nid = 1\n')
+
+
+def edit(old: str, new: str) -> str:
+    assert BASE.count(old) == 1, old
+    return BASE.replace(old, new)
+
+
+#: (robot file text, the message the page shows)
+CASES: list[tuple[str, str]] = [
+    (edit('[joints.j]\n', '[joints.j]\ntpye = "x"\n'), "joints.j.tpye: unknown key; expected one "
+     "of: type, parent, child, origin, axis, limit, damping, friction, home"),
+    (edit('parent = "base"\n', ''), "joints.j.parent: required key is missing"),
+    (edit('type = "revolute"', 'type = "hinge"'), "joints.j.type: invalid enum value 'hinge'; "
+     "expected one of: revolute, continuous, prismatic, fixed"),
+    (edit('concurrency_limit = 1', 'concurrency_limit = "one"'),
+     "categories.motion.concurrency_limit: expected int, got str"),
+    (edit('concurrency_limit = 1', 'concurrency_limit = 0'),
+     "categories.motion.concurrency_limit: expected an integer >= 1, got 0"),
+    (edit('upper = "90 deg"', 'upper = "90 degrees"'), "joints.j.limit.upper: unknown unit "
+     "'degrees'; expected a angle unit: rad, deg, °"),
+    (edit('upper = "90 deg"', 'upper = "90 mm"'), "joints.j.limit.upper: 'mm' is a length "
+     "unit; expected a angle unit: rad, deg, °"),
+    (edit('category = "motion"', 'category = "motion"\ntimeout = "10 deg"'),
+     "commands.move_to.timeout: 'deg' is a angle unit; expected a time unit: s, ms, min"),
+    (edit('upper = "90 deg"', 'upper = "-100 deg"'), "joints.j.limit: lower "
+     "(-1.5707963267948966) is above upper (-1.7453292519943295)"),
+    (edit('upper = "90 deg"', 'upper = "90 deg", velocity = "-1 rad/s"'),
+     "joints.j.limit.velocity: expected a positive number, got -1.0"),
+    (edit('limit = {', 'home = "100 deg"\nlimit = {'), "joints.j.home: home 1.7453292519943295 "
+     "is outside the joint limits [-1.5707963267948966, 1.5707963267948966]"),
+    (edit('child = "arm"', 'child = "hand"'),
+     "joints.j.child: unknown link 'hand'; expected one of: base, arm"),
+    (edit('category = "motion"', 'category = "moton"'), "commands.move_to.category: unknown "
+     "category 'moton'; expected one of: default, motion"),
+    (edit('handler = "bbd.commands:MoveTo"',
+          'handler = "bbd.commands:MoveTo"\nallowed_states = ["idel"]'),
+     "commands.move_to.allowed_states[0]: unknown state 'idel'; expected '*' or one of: "
+     "disarmed, idle"),
+    (edit('category = "motion"', 'category = "motion"\ncancel = ["all"]'),
+     "commands.move_to.cancel[0]: unknown category 'all'; expected '*' or one of: default, "
+     "motion"),
+    (edit('bbd.commands:MoveTo', 'bbd.commands:MoveTO'),
+     "commands.move_to.handler: module 'bbd.commands' has no attribute 'MoveTO'"),
+    (edit('bbd.commands:MoveTo', 'bbd.commands.MoveTo'),
+     "commands.move_to.handler: expected 'module:attr', got 'bbd.commands.MoveTo'"),
+    (edit('bbd.commands:MoveTo', 'mycmds:MoveTo'), "commands.move_to.handler: cannot import "
+     "module 'mycmds': ModuleNotFoundError: No module named 'mycmds'"),
+    (edit('category = "motion"', 'category = "motion"\noptions = { speed = 1 }'),
+     "commands.move_to.options: options do not fit bbd.commands:MoveTo: got an unexpected "
+     "keyword argument 'speed'"),
+    (BASE + '[commands.rec]\nhandler = "bbd.commands:SetState"\noptions = { to = "recording" }\n',
+     "commands.rec.options.to: unknown state 'recording'; expected one of: disarmed, idle"),
+    (BASE + '[commands.arm2]\nhandler = "bbd.commands:Arm"\nallowed_states = ["disarmed"]\n',
+     "commands.arm2.handler: at most one arm command is allowed; 'arm' already is one"),
+    (edit('allowed_states = ["disarmed"]', 'allowed_states = ["idle"]'),
+     "commands.arm.allowed_states: the arm command must be allowed in 'disarmed'"),
+    (edit('name = "r"', 'name = "r"\ninitial_state = "ready"'),
+     "initial_state: unknown state 'ready'; expected one of: idle"),
+    (BASE + '[states.error]\n', "states.error: 'error' is reserved (a safety state or the "
+     "reported 'executing'); choose another name"),
+    (BASE + TOLERANCE + 'default = "small"\n',
+     "commands.move_to.arguments.tolerance.default: expected a number (float), got str"),
+    (BASE + TOLERANCE + 'required = true\ndefault = 0.1\n',
+     "commands.move_to.arguments.tolerance.default: a required argument cannot have a default"),
+    (BASE + TOLERANCE + 'choices = [0.01, "big"]\n',
+     "commands.move_to.arguments.tolerance.choices[1]: expected a number (float), got str"),
+    (edit('bus = "b"', 'bus = "arm"'), "actuators.j.bus: unknown bus 'arm'; expected one of: b"),
+    (edit('joint = "j"\nid', 'joint = "k"\nid'),
+     "actuators.j.joint: unknown joint 'k'; expected one of: j"),
+    (edit('[links.arm]', '[links.arm]\n[links.hand]') + SECOND_JOINT,
+     "actuators.k.id: id 1 is already used on bus 'b' by actuator 'j'"),
+    (edit('[links.arm]', '[links.arm]\n[links.x]'), "links: the topology must have exactly one "
+     "root link (a link that is no joint's child); found 2: base, x"),
+    (edit('[links.arm]', '[links.arm]\nvisual = { shape = "box", size = [0.1, 0.1] }'),
+     "links.arm.visual.size: a box needs 3 sizes, got 2"),
+    (edit('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nbaud = 115200'),
+     "buses.b.baud: unknown key; expected one of: driver, port, baudrate, rate_hz, "
+     "stall_ticks, stall_min_ms, retries, degraded_after, down_after, timeout_ms, address, "
+     "frequency, osc_hz, bus_watchdog_ms"),
+    (BASE + '[simulation]\nengine = "mujoco"\ntimestep = "2 ms"\n',
+     "simulation.timestep: expected float, got str"),
+    (edit('name = "r"', 'name = "r"\nurdf = "r.urdf"'),
+     "urdf: give either urdf or [links]/[joints], not both"),
+    (edit('name = "r"', 'name = r'), "not valid TOML: Invalid value (at line 1, column 8)"),
+    (BASE + '[parameters.motion.speed]\ntype = "float"\ndefault = "30 deg/s"\n'
+     'unit = "deg/s"\nmax = "10 deg/s"\n',
+     "parameters.motion.speed.default: above max; max 0.17453292519943295"),
+]
+
+DAEMON_CASES: list[tuple[str, str]] = [
+    ('sockt = "/x"', "sockt: unknown key; expected one of: socket, socket_group, robot, "
+     "result_ttl, max_frame, max_in_flight, subscriber_queue, log_level, state_dir, access"),
+    ('log_level = "verbose"', "log_level: invalid enum value 'verbose'; expected one of: "
+     "debug, info, warning, error, critical"),
+    ("max_frame = 8", "max_frame: expected at least 16, got 8"),
+    ('[access]\noperators = ["@"]', "access.operators[0]: expected a user name or @group"),
+    ('result_ttl = "5 min"', "result_ttl: expected float, got str"),
+]
+
+
+def test_the_base_file_is_valid() -> None:
+    load_robot_text(BASE, file="r.toml")
+
+
+@pytest.mark.parametrize(("text", "message"), CASES, ids=[m.split(":")[0] for _, m in CASES])
+def test_robot_file_error_is_the_one_on_the_page(text: str, message: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_robot_text(text, file="r.toml")
+    assert str(e.value) == f"r.toml: {message}"
+    assert f"r.toml: {message}\n" in PAGE
+
+
+@pytest.mark.parametrize(("text", "message"), DAEMON_CASES,
+                         ids=[m.split(":")[0] for _, m in DAEMON_CASES])
+def test_daemon_config_error_is_the_one_on_the_page(text: str, message: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_daemon_config_text(text, file="bbd.toml")
+    assert str(e.value) == f"bbd.toml: {message}"
+    assert f"bbd.toml: {message}\n" in PAGE
