@@ -27,7 +27,7 @@ With ``--profile`` the 16-client run is repeated with the daemon under
 cProfile and the functions that take the time are printed.
 
     python bench/throughput.py               # ~60 s
-    python bench/throughput.py --quick       # ~15 s
+    python bench/throughput.py --quick       # ~20 s
     python bench/throughput.py --profile --window 5
 """
 
@@ -147,7 +147,7 @@ def fanout(loop: str, rate_hz: float, subs: list[int], max_rate: float, warmup: 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="~15 s: 2 s windows, uvloop only")
+    ap.add_argument("--quick", action="store_true", help="~20 s: 1 s windows, uvloop only")
     ap.add_argument("--loop", choices=["both", "uvloop", "asyncio"], default="both")
     ap.add_argument("--depth", type=int, default=16, help="requests in flight per client")
     ap.add_argument("--window", type=float, default=2.5, help="seconds counted per figure")
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sustained", type=int, default=3, metavar="N",
                     help="windows of sustained 16-client load per result_ttl (0: skip)")
     a = ap.parse_args(argv)
-    window, warmup = (1.5, 0.5) if a.quick else (a.window, 1.0)
+    window, warmup = (1.0, 0.3) if a.quick else (a.window, 1.0)
     n_sustained = min(a.sustained, 2) if a.quick else a.sustained
     loops = ["uvloop", "asyncio"] if a.loop == "both" and not a.quick else \
         ["uvloop" if a.loop == "both" else a.loop]
