@@ -515,10 +515,10 @@ def cmd_params(c: Ctx) -> int:
     ns = c.ns
     if ns.action in (None, "list"):
         params = c.client.params_list()
-        c.out(lambda: table([[n, p.value, p.type, p.min, p.max, p.doc]
+        c.out(lambda: table([[n, p.value, p.unit or "", p.type, p.min, p.max, p.doc]
                              for n, p in sorted(params.items())],
-                            ["name", "value", "type", "min", "max", "doc"])
-              if params else "no parameters", params)
+                            ["name", "value", "unit", "type", "min", "max", "doc"])
+              or "no parameters", params)
         return Exit.OK
     if ns.action == "get":
         if not ns.name:

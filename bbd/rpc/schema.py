@@ -351,11 +351,16 @@ class SafetyResult(msgspec.Struct):
 
 
 class ParamInfo(msgspec.Struct, kw_only=True):
+    """One entry of ``params.list`` (PROTOCOL.md keys, then bbd's extras)."""
+
     value: Any
     type: str = ""
-    min: float | None = None
-    max: float | None = None
+    min: int | float | None = None
+    max: int | float | None = None
     doc: str = ""
+    default: Any = None
+    unit: str | None = None
+    choices: list[Any] | None = None
 
 
 class ParamValue(msgspec.Struct):
