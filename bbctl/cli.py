@@ -293,7 +293,16 @@ class Ctx:
             self._client.close()
 
 
+def _raw(c: Ctx, method: str) -> bool:
+    """--json prints the daemon's own result, keys this bbctl does not know included."""
+    if c.json:
+        print(_json(c.client.call(method)))
+    return c.json
+
+
 def cmd_status(c: Ctx) -> int:
+    if _raw(c, "state"):
+        return Exit.OK
     st = c.client.state()
     hello = c.client.hello_result
 
@@ -325,6 +334,8 @@ def cmd_status(c: Ctx) -> int:
 
 
 def cmd_info(c: Ctx) -> int:
+    if _raw(c, "info"):
+        return Exit.OK
     info = c.client.info()
 
     def human() -> str:
@@ -343,6 +354,8 @@ def cmd_info(c: Ctx) -> int:
 
 
 def cmd_commands(c: Ctx) -> int:
+    if _raw(c, "commands"):
+        return Exit.OK
     cmds = c.client.commands()
 
     def human() -> str:
