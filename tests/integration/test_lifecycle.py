@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 from bbd_itest import LOOPS, ROBOT, Daemon, RawConn, daemon_env, wait_ready
 
-from bbctl.base import ConnectionLost, RpcError
+from bbctl.base import ConnectError, ConnectionLost, RpcError
 
 
 @pytest.mark.parametrize("loop", LOOPS)
@@ -224,3 +224,36 @@ def test_requests_during_shutdown_are_unavailable(daemon_factory: Any) -> None:
 def _fresh_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix="bbd-", dir="/tmp"))
 
+
+
+def test_clients_reconnect_on_demand_after_a_restart(daemon_factory: Any) -> None:
+    import asyncio
+
+    from bbctl.client import Client
+
+    tmp = _fresh_dir()
+    first: Daemon = daemon_factory(directory=tmp)
+    sync = first.client()
+    sync.connect()
+
+    async def use(cl: Client) -> str:
+        return (await cl.state()).safety
+
+    loop = asyncio.new_event_loop()
+    try:
+        aio = Client(first.socket)
+        assert loop.run_until_complete(use(aio)) == "disarmed"
+        assert first.stop() == 0
+        with pytest.raises(ConnectionLost):
+            sync.state()
+        with pytest.raises((ConnectionLost, ConnectError)):
+            loop.run_until_complete(use(aio))
+        second: Daemon = daemon_factory(directory=tmp)
+        assert second.socket == first.socket
+        # the next call opens a new connection to whoever listens now
+        assert sync.state().safety == "disarmed"
+        assert loop.run_until_complete(use(aio)) == "disarmed"
+        loop.run_until_complete(aio.close())
+    finally:
+        loop.close()
+        sync.close()
