@@ -494,6 +494,10 @@ class Execution:
         self.stop_data: dict[str, Any] = {}
         self.stop_result: Result | None = None
         self.abandoned = False
+        #: (state before, state set) by the command's own transition_state calls,
+        #: so a command that fails can give the robot back the state it found
+        self.entry_state: str | None = None
+        self.transitioned_to: str | None = None
         self._mailbox: collections.deque[Any] = collections.deque(maxlen=MAILBOX_SIZE)
         self._mail_waiter: asyncio.Future[None] | None = None
         self._timers: list[asyncio.TimerHandle] = []

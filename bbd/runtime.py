@@ -280,6 +280,8 @@ class Runtime:
             self._abandoned += 1
         if outcome.ok and outcome.next_state is not None:
             self._apply_next_state(ex, outcome.next_state)
+        elif not outcome.ok:
+            self._restore_state(ex)
         self._counts[outcome.kind] += 1
         self.pubsub.publish(["command", ex.command, ex.id], ex.event_for(outcome))
         loop = asyncio.get_running_loop()
@@ -291,8 +293,25 @@ class Runtime:
             fut.set_result(outcome)
         log.info("%s %s: %s", ex.command, ex.id, outcome.kind)
 
+    def _restore_state(self, ex: Execution) -> None:
+        """A command that moved the robot to a state with `transition_state`
+        and then failed (crashed, cancelled, timed out) gives back the state it
+        found, unless something else changed the state since."""
+        if (ex.transitioned_to is None or ex.entry_state is None
+                or self.operational_state != ex.transitioned_to
+                or self.safety.state is not SafetyState.ARMED):
+            return
+        log.info("%s %s: failed; state back to %s", ex.command, ex.id, ex.entry_state)
+        self._set_operational(ex.entry_state, by=f"{ex.command} failed")
+
     def _apply_next_state(self, ex: Execution, state: str) -> None:
         if state == DISARMED:
+            # only a real disarm reaches 'disarmed': an armed robot reporting
+            # 'disarmed' would accept `arm` again with torque on
+            if self.safety.state is SafetyState.ARMED:
+                log.warning("%s %s: next_state disarmed ignored: the robot is still armed "
+                            "(use the disarm command or safety.disarm)", ex.command, ex.id)
+                return
             self._set_operational(DISARMED, by=ex.command)
         elif self.safety.state is SafetyState.ARMED:
             self._set_operational(state, by=ex.command)
@@ -330,6 +349,9 @@ class Runtime:
             raise BbdError(ErrorKind.NOT_ALLOWED, f"cannot change state while "
                            f"{self.safety.state.value}", current_state=self.operational_state,
                            safety=self.safety.state.value)
+        if ex.entry_state is None:
+            ex.entry_state = self.operational_state
+        ex.transitioned_to = state
         self._set_operational(state, by=ex.command)
 
     def _on_safety(self, old: SafetyState, new: SafetyState) -> None:

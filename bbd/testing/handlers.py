@@ -153,15 +153,18 @@ class Ticker(Command):
 
 class Transit(Command):
     """ctx.transition_state(goal["state"]), then Ok; with `then` also a
-    next_state."""
+    next_state; with `crash` it raises after the transition instead."""
 
     arguments: ClassVar[Mapping[str, ArgumentSpec]] = {
         "state": ArgumentSpec("state", ArgType.STR, required=True),
         "then": ArgumentSpec("then", ArgType.STR),
+        "crash": ArgumentSpec("crash", ArgType.BOOL, default=False),
     }
 
     async def handle_command(self, goal: dict[str, Any], ctx: Context) -> Result | None:
         await ctx.transition_state(goal["state"])
+        if goal.get("crash"):
+            raise RuntimeError("crashed after the transition")
         return Ok(None, next_state=goal.get("then"))
 
 

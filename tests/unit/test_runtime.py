@@ -278,6 +278,32 @@ def test_transition_state_from_a_running_command(arun, robot: Robot) -> None:  #
     arun(body)
 
 
+def test_a_failing_command_gives_back_the_state_it_found(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    async def body() -> None:
+        async with started_runtime(robot, armed=True) as (rt, _):
+            sub = rt.pubsub.subscribe(["state_machine"])
+            o = await rt.wait(await rt.execute("transit", {"state": "paused", "crash": True}))
+            assert o.error is not None and o.error.kind == "crashed"
+            assert rt.state().operational_state == "idle"
+            assert op_transitions(sub) == [("idle", "paused"), ("paused", "idle")]
+
+    arun(body)
+
+
+def test_next_state_disarmed_from_an_armed_robot_is_ignored(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    """Only a real disarm reaches 'disarmed': a robot that reads 'disarmed'
+    with torque on would accept `arm` again."""
+    async def body() -> None:
+        async with started_runtime(robot, armed=True) as (rt, _):
+            o = await rt.wait(await rt.execute("transit", {"state": "paused",
+                                                           "then": "disarmed"}))
+            assert o.ok
+            snap = rt.state()
+            assert snap.safety == "armed" and snap.operational_state == "paused"
+
+    arun(body)
+
+
 def test_transition_state_refused_when_not_armed(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
     async def body() -> None:
         async with started_runtime(robot) as (rt, _):
