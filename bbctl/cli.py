@@ -497,7 +497,7 @@ def cmd_watch(c: Ctx) -> int:
     live = Live()
     latest: dict[tuple[str, ...], Event] = {}
     redraw = live.tty and not c.json and not c.ns.lines
-    for ev in _merged(c.client, list(subs)):
+    while (ev := c.client.next_event()) is not None:
         if c.json:
             print(_json(ev), flush=True)
         elif redraw:
@@ -512,16 +512,6 @@ def cmd_watch(c: Ctx) -> int:
             print(f"{_when(ev.ts)} {'/'.join(ev.topic)} {ev.type} {_json(ev.payload)}{drop}",
                   flush=True)
     return Exit.OK
-
-
-def _merged(client: SyncClient, subs: list[int]) -> Iterable[Event]:
-    """Events of several subscriptions of one client, in arrival order."""
-    while True:
-        for sid in subs:
-            q = client._events.get(sid)
-            while q:
-                yield q.popleft()
-        client._read_one(None)
 
 
 def cmd_params(c: Ctx) -> int:

@@ -221,6 +221,25 @@ class SyncClient:
         ``bus.scan`` or ``sim.step``)."""
         return decode_value(self._request(method, params, timeout), Any)
 
+    def next_event(self, timeout: float | None = None) -> Event | None:
+        """The next event of any subscription of this client, or None after
+        `timeout` seconds.
+
+        Example::
+
+            c.subscribe(["state_machine"]); c.subscribe(["command"])
+            while (ev := c.next_event(timeout=1.0)) is not None:
+                print(ev.sub, ev.topic)
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            # events queued while a call waited: the earliest published first
+            waiting = [q for q in self._events.values() if q]
+            if waiting:
+                return min(waiting, key=lambda q: q[0].ts).popleft()
+            if not self._read_one(deadline):
+                return None
+
     def _next_event(self, sub: int, timeout: float | None) -> Event | None:
         q = self._events.get(sub)
         if q is None:
