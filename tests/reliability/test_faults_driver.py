@@ -24,6 +24,7 @@ from typing import Any
 import pytest
 from bbd_rel import DRIVER_ENTRY, Bbd, new_dir, robot_file, start, until, write_robot
 
+from bbctl.base import RpcError
 from bbctl.sync import SyncClient, SyncSubscription
 from drivers.emulation import PtyLink
 from drivers.feetech.codec import StatusError
@@ -135,7 +136,8 @@ def test_a_servo_that_stops_answering_stops_the_robot_and_the_bus_recovers(
     err = _hardware_error(sub)
     assert err["bus"] == "arm" and err["device"] == 2, err
     _stopped(c, rig, eid)
-    assert c.state().safety in ("disarmed", "error")
+    # the broadcast torque-off needs no reply: the disarm is confirmed
+    until(lambda: c.state().safety == "disarmed", 5, "disarmed")
     # the cable is pushed back in: the bus restarts by itself, disarmed
     rig.chain.faults.missing.clear()
     until(lambda: rig.bus(c)["restarts"] > restarts0 and rig.bus(c)["state"] == "up", 15,
@@ -224,13 +226,15 @@ def test_a_fault_inside_the_bus_thread_stops_the_robot_and_restarts_the_bus(
         out = c.await_(eid, timeout=10)
         assert out.error is not None and out.error.kind in ("cancelled", "disarmed")
         (faults / "stall").unlink(missing_ok=True)  # the wedged call returns
-        # no emergency path in this driver: the disarm settles once the thread
-        # is gone, confirmed or not
-        until(lambda: c.state().safety in ("disarmed", "error"), 10, "disarm settled")
+        # this driver has no emergency torque-off path and its thread is gone:
+        # the disarm cannot be confirmed, so `error` (DESIGN.md "Safety")
+        until(lambda: c.state().safety == "error", 10, "safety error")
         until(lambda: c.stats()["hardware"]["head"]["state"] == "up"
               and c.stats()["hardware"]["head"]["restarts"] >= 1, 15, "bus restarted")
-        if c.state().safety == "error":
-            c.force_disarm()
+        with pytest.raises(RpcError) as refused:  # error is acknowledged first
+            c.run("arm")
+        assert refused.value.kind == "safety_error"
+        assert c.force_disarm() == "disarmed"
         c.run("arm")
         assert c.state().safety == "armed"
     assert d.stop() == 0, d.logs()[-3000:]
