@@ -408,6 +408,14 @@ class Daemon:
         if self.params is not None:
             await self.params.close()
         state_dir = self.opts.state_dir or self.loaded.config.state_dir or DEFAULT_STATE_DIR
+        if not self.opts.state_dir and state_dir == DEFAULT_STATE_DIR and \
+                not _can_create(os.path.join(state_dir, "params.json")):
+            # a newcomer's `bbd --sim` as a normal user: no /var/lib/bbd to write
+            from bbd.params import user_state_dir
+
+            state_dir = str(user_state_dir())
+            log.info("cannot create %s (not root): keeping parameters in %s",
+                     DEFAULT_STATE_DIR, state_dir)
         store = ParamStore(runtime.robot, runtime.pubsub, runtime.safety, state_dir)
         await store.start()
         runtime.params = store

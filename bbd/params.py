@@ -437,6 +437,14 @@ def state_file(state_dir: str | os.PathLike[str], robot: str) -> Path:
     return Path(state_dir) / f"params-{safe}.json"
 
 
+def user_state_dir() -> Path:
+    """Where a daemon run by a normal user keeps its state when it cannot
+    create /var/lib/bbd: ``$XDG_STATE_HOME/bbd``, else ``~/.local/state/bbd``."""
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local",
+                                                            "state")
+    return Path(base) / "bbd"
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Replace `path` with `data` so that a crash at any point leaves the old
     content or the new one: temp file in the same directory, flush, fsync,
@@ -960,5 +968,6 @@ __all__ = [
     "resolve_options",
     "specs_of",
     "state_file",
+    "user_state_dir",
     "write_atomic",
 ]

@@ -379,3 +379,27 @@ def test_close_does_not_wait_forever_for_a_hung_disk(state_dir: Path, monkeypatc
         release.set()
     run(main())
     assert any("did not finish" in r.getMessage() for r in caplog.records)
+
+
+def test_a_daemon_that_cannot_create_the_default_state_dir_uses_the_users(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    import bbd.daemon
+    from bbd.config import DaemonConfig
+    from bbd.daemon import Daemon, Loaded, Options
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(bbd.daemon, "_can_create", lambda path: False)
+
+    async def main(opts: Options) -> Path | None:
+        d = Daemon(opts)
+        d.loaded = Loaded(DaemonConfig(), None, ROBOT, str(PARAMS_ROBOT))
+        runtime = Runtime(ROBOT)
+        await d._build_params(runtime)
+        assert d.params is not None and runtime.params is d.params
+        await d.params.close()
+        return d.params.path
+
+    assert run(main(Options())) == tmp_path / "xdg" / "bbd" / "params-ptest.json"
+    # an explicit --state-dir is used as given, even when it cannot be written
+    assert run(main(Options(state_dir=str(tmp_path / "mine")))) == \
+        tmp_path / "mine" / "params-ptest.json"
