@@ -21,9 +21,10 @@ from bbd.rpc import schema
 from bbd.rpc.framing import encode_frame
 
 
-@pytest.fixture(scope="module")
-def d() -> Iterator[Bbd]:
-    daemon = start(robot=robot_file("rel.toml"))
+@pytest.fixture(scope="module", params=["uvloop", "asyncio"])
+def d(request: pytest.FixtureRequest) -> Iterator[Bbd]:
+    """Both event loops: their transports' flow control differs."""
+    daemon = start(robot=robot_file("rel.toml"), loop=request.param)
     yield daemon
     daemon.close()
 
@@ -127,6 +128,7 @@ def test_a_client_that_never_reads_its_answers_is_not_buffered_without_bound(
     growth = d.rss_kb() - rss0
     s.close()
     settle(c, "connections", 1)
+    print(f"never-reading peer: {sent} requests sent, RSS +{growth} kB")
     assert blocked, f"the daemon kept reading: {sent} requests accepted, RSS +{growth} kB"
     assert growth < 16 * 1024, f"RSS grew {growth} kB for {sent} unread answers"
     assert others < 1.0
