@@ -11,12 +11,13 @@ from __future__ import annotations
 import shutil
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from bbd_rel import Bbd, new_dir, start, until, write_robot
+from bbd_rel import Bbd, new_dir, robot_file, start, until, write_robot
 
 from bbctl.base import ClientError
 from drivers.emulation import PtyLink
@@ -113,3 +114,19 @@ def test_kill_9_leaves_nothing_that_blocks_the_next_start(bench: Bench) -> None:
         out = c.execute_wait("move_to", {"positions": {"pan": 0.1}}, timeout=20)
         assert out.ok, out
     assert again.stop() == 0
+
+
+def test_sigterm_with_a_handler_ignoring_cancellation_still_exits_promptly() -> None:
+    """A handler that swallows its cancellation for 30 s cannot hold the
+    daemon: it is abandoned after the grace and the process exits 0."""
+    d = start(robot=robot_file("rel.toml"))
+    try:
+        with d.client() as c:
+            c.execute("stubborn")
+            until(lambda: c.state().executing, 3, "stubborn running")
+        t0 = time.monotonic()
+        assert d.stop(signal.SIGTERM, timeout=15) == 0, d.logs()[-3000:]
+        assert time.monotonic() - t0 < 10
+        assert not Path(d.socket).exists()
+    finally:
+        d.close()
