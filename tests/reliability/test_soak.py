@@ -203,9 +203,10 @@ def test_soak_mixed_load_with_bus_faults_loses_and_leaks_nothing() -> None:
     d = start(robot=robot, directory=workdir, config=SOAK_CONFIG)
 
     def pull_a_servo() -> None:
-        # longer than down_after (0.4 s): a real fault, not a retried glitch
+        # three times down_after (0.4 s), so a loaded machine's slow ticks
+        # still make it a real fault, not a retried glitch
         chain.faults.missing.add(2)
-        time.sleep(0.6)
+        time.sleep(1.2)
         chain.faults.missing.clear()
 
     try:
