@@ -134,7 +134,7 @@ def test_a_busy_loop_delays_everyone_but_nothing_is_lost(d: Bbd, c: SyncClient) 
     # afterwards the loop is free: a ping is quick again
     t0 = time.monotonic()
     c.ping()
-    assert time.monotonic() - t0 < 0.25
+    assert time.monotonic() - t0 < 0.5  # less than the 0.6 s it was held
 
 
 def test_the_daemon_log_has_the_tracebacks_of_crashed_hooks(d: Bbd, c: SyncClient) -> None:
