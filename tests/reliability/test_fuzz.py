@@ -451,11 +451,13 @@ def _baseline(d: Bbd) -> tuple[int, int]:
     return tasks, d.rss_kb()
 
 
+@pytest.mark.parametrize("loop", ["uvloop", "asyncio"])
 def test_daemon_survives_thousands_of_hostile_frames_and_the_good_client_is_served(
-        daemon_factory: Callable[..., Bbd]) -> None:
-    d = daemon_factory(robot=robot_file("rel.toml"), config=FUZZ_CONFIG)
-    # warm-up: allocator pools, caches and lazy imports settle first
-    _fuzz_round(d, per_conn=300, conns=2, seconds=1.0)
+        daemon_factory: Callable[..., Bbd], loop: str) -> None:
+    d = daemon_factory(robot=robot_file("rel.toml"), config=FUZZ_CONFIG, loop=loop)
+    # warm-up: allocator pools, caches and lazy imports settle first (with
+    # asyncio the first 4 s of this load add ~4 MB, then RSS stays flat)
+    _fuzz_round(d, per_conn=1500, conns=4, seconds=3.0)
     tasks0, rss0 = _baseline(d)
     counts = _fuzz_round(d, per_conn=max(1500, FUZZ_RUNS // 40), conns=4,
                          seconds=4.0, min_good=20)
