@@ -13,11 +13,11 @@ Example::
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 
-class ErrorKind(str, Enum):
+class ErrorKind(StrEnum):
     """Machine-readable error kinds (PROTOCOL.md "Error kinds" and Outcome kinds)."""
 
     # RPC level
@@ -117,3 +117,10 @@ class BusFault(BbdError):
         self.fault = fault
         self.transient = transient
         super().__init__(ErrorKind.HARDWARE, message, bus=bus, device=device, fault=fault)
+
+    def fresh(self, prefix: str = "") -> BusFault:
+        """A new exception with the same facts. Raise a fresh one wherever a
+        stored fault is raised again: re-raising one instance from many places
+        chains its tracebacks and contexts without end."""
+        return BusFault(self.bus, prefix + self.message, device=self.device,
+                        fault=self.fault, transient=self.transient)

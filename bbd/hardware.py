@@ -67,6 +67,7 @@ class _BusSlot:
     backoff: float = 0.5
     last_fault: str = ""
     handled_faults: int = 0
+    estops_done: int = 0  # faults whose e-stop has completed
     wedged_since: float | None = None  # monotonic; the thread would not stop
 
 
@@ -312,6 +313,7 @@ class Hardware:
             await self.runtime.estop(f"hardware fault on bus {bus}: {fault.message}")
         except Exception:
             log.exception("bus %s: e-stop after fault failed", bus)
+        self.slots[bus].estops_done += 1
         await self._restart(bus)
 
     async def _restart(self, name: str) -> None:
@@ -378,6 +380,8 @@ class Hardware:
         async def disarm() -> None:
             slot = self.slots[name]
             bus = slot.bus
+            if slot.faulted and not bus.torque_on:
+                return  # never energized since it (re)started: nothing to turn off
             if slot.faulted or not bus.alive():
                 ok = await bus.emergency_disarm()
             else:

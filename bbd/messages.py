@@ -11,7 +11,7 @@ Example::
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import msgspec
@@ -47,7 +47,7 @@ class Transition(Payload, frozen=True, kw_only=True):
     kind: str = "operational"  # "operational" or "safety"
 
 
-class CommandStatus(str, Enum):
+class CommandStatus(StrEnum):
     STARTED = "started"
     SUCCEEDED = "succeeded"
     FAILED = "failed"
@@ -83,7 +83,7 @@ class HardwareError(Payload, frozen=True, kw_only=True):
     message: str
 
 
-class BusState(str, Enum):
+class BusState(StrEnum):
     STARTING = "starting"
     UP = "up"
     DEGRADED = "degraded"

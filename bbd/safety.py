@@ -142,7 +142,11 @@ class Safety:
 
     async def _run_hook(self, reg: _Registration, fn: Hook, what: str) -> HookFailure | None:
         try:
-            result = await asyncio.wait_for(_call(fn), reg.timeout)
+            # a hook whose waiter is cancelled may still end with an error;
+            # retrieve it so it is not reported as "never retrieved"
+            task = asyncio.ensure_future(_call(fn))
+            task.add_done_callback(lambda t: t.cancelled() or t.exception())
+            result = await asyncio.wait_for(task, reg.timeout)
         except TimeoutError:
             return HookFailure(reg.name, f"{what} hook timed out after {reg.timeout:g} s")
         except asyncio.CancelledError:

@@ -40,7 +40,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from concurrent.futures import Future as ThreadFuture
 from concurrent.futures import InvalidStateError
 from dataclasses import dataclass, field
@@ -251,9 +251,15 @@ class Bus(abc.ABC):
     # ---- loop side ---------------------------------------------------------------------
 
     @property
-    def ready(self) -> asyncio.Future[None]:
+    def ready(self) -> Awaitable[None]:
         """Resolves when `open` finished; raises its `BusFault` when it failed."""
-        return asyncio.wrap_future(self._ready)
+        return self._wait_ready()
+
+    async def _wait_ready(self) -> None:
+        try:
+            await asyncio.wrap_future(self._ready)
+        except BusFault as e:
+            raise e.fresh() from None
 
     def start(
         self,
@@ -426,8 +432,8 @@ class Bus(abc.ABC):
             except queue.Empty:
                 return
             if fut.set_running_or_notify_cancel():
-                fut.set_exception(self.fault or BusFault(
-                    self.name, "bus thread stopped", fault="down"))
+                fut.set_exception(self.fault.fresh("bus thread stopped: ") if self.fault
+                                  else BusFault(self.name, "bus thread stopped", fault="down"))
 
     def _die(self, fault: BusFault) -> None:
         self.fault = fault

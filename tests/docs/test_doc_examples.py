@@ -113,7 +113,7 @@ def test_sweep_goal_is_checked_before_anything_moves() -> None:
     assert [d["argument"] for _, d in refusals] == ["joint", "count", "amplitude", "joint"]
 
 
-def test_cancelled_sweep_holds_where_it_is_and_keeps_the_state() -> None:
+def test_cancelled_sweep_holds_where_it_is_and_gives_the_state_back() -> None:
     async def main() -> tuple[Outcome, float, float, str]:
         async with started_runtime(sweeper(), armed=True) as (rt, act), sensors(rt, act):
             exec_id = await rt.execute("sweep", {"joint": "tilt", "amplitude": 0.4})
@@ -128,8 +128,8 @@ def test_cancelled_sweep_holds_where_it_is_and_keeps_the_state() -> None:
     assert outcome.error.kind == "cancelled"
     assert outcome.error.data["reached"] == 0
     assert 0.25 < here < 0.35 and goal == pytest.approx(here)  # result() held it
-    # documented in howto-command.md: an Err carries no next_state
-    assert state == "sweeping"
+    # documented in howto-command.md: a failed command gives the state back
+    assert state == "idle"
 
 
 def test_disarm_command_cancels_a_sweep_and_a_safety_change_disarms_it() -> None:
@@ -232,4 +232,6 @@ def test_memory_bus_with_a_missing_servo_fails_ready_and_reports_the_fault() -> 
 
     raised, reported = asyncio.run(asyncio.wait_for(main(), 10))
     assert (raised.fault, raised.device) == ("missing", 2)
-    assert reported is raised
+    # the same fault, raised as a fresh exception (see BusFault.fresh)
+    assert (reported.fault, reported.device, reported.message) == \
+        (raised.fault, raised.device, raised.message)

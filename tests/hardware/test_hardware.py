@@ -216,3 +216,20 @@ async def test_a_bus_thread_wedged_past_the_limit_stops_feeding_systemd(rig: Rig
     await rig.until(lambda: not rig.hw.healthy(), timeout=3.0)
     assert rig.runtime.state().safety == "disarmed"
     await rig.until(lambda: rig.hw.healthy() and rig.bus.opened >= 2, timeout=5.0)
+
+
+def _dead_port(bus: FakeBus) -> None:
+    bus.fail_open = True
+    bus.estop_works = False  # the port is gone: no path reaches the servos
+
+
+@rig_test(_dead_port)
+async def test_arming_with_a_missing_port_is_refused_and_stays_disarmed(rig: Rig) -> None:
+    """Nothing on a bus that never opened was energized: the failed arm's
+    clean-up disarm must not leave the robot in `error`."""
+    # the failed open's own e-stop has run (it would cancel an arm racing it)
+    await rig.until(lambda: rig.hw.slots["arm"].estops_done >= 1)
+    out = await rig.run("arm")
+    assert not out.ok and out.error is not None
+    assert "down" in out.error.message
+    assert rig.runtime.state().safety == "disarmed"

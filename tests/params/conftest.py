@@ -12,12 +12,10 @@ from typing import Any
 import pytest
 
 HERE = Path(__file__).resolve().parent
-ROBOTS = HERE / "robots"
-PARAMS_ROBOT = ROBOTS / "params.toml"
-ARM_ROBOT = ROBOTS / "arm.toml"
-
 sys.path.insert(0, str(HERE.parent / "integration"))
-sys.path.insert(0, str(HERE))  # params_handlers, for robot files built in tests
+sys.path.insert(0, str(HERE))  # params_handlers, paramtest
+
+from paramtest import ARM_ROBOT, PARAMS_ROBOT  # noqa: E402
 
 from bbd_itest import Daemon, start_daemon  # noqa: E402
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ARM_ROBOT
+from paramtest import ARM_ROBOT
 
 from bbctl.base import RpcError
 from bbd.params import state_file
@@ -241,7 +241,7 @@ def test_bbctl_params(daemon_factory: Any, state_dir: Path) -> None:
 def test_a_reload_keeps_values_that_still_fit(daemon_factory: Any, state_dir: Path,
                                              tmp_path: Path) -> None:
     from bbd_itest import wait_ready
-    from conftest import PARAMS_ROBOT
+    from paramtest import PARAMS_ROBOT
 
     robot = tmp_path / "ptest.toml"
     text = PARAMS_ROBOT.read_text()

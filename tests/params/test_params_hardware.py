@@ -10,7 +10,7 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import pytest
-from conftest import ARM_ROBOT
+from paramtest import ARM_ROBOT
 
 from bbd.config import load_robot
 from bbd.errors import BbdError, ErrorKind

@@ -7,7 +7,7 @@ import textwrap
 from typing import Any
 
 import pytest
-from conftest import ARM_ROBOT, PARAMS_ROBOT
+from paramtest import ARM_ROBOT, PARAMS_ROBOT
 
 from bbd.config import load_robot, load_robot_text
 from bbd.errors import ConfigError

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import PARAMS_ROBOT
+from paramtest import PARAMS_ROBOT
 
 from bbd.config import load_robot, load_robot_text
 from bbd.errors import BbdError, ErrorKind
