@@ -454,12 +454,13 @@ async def timed(n: int, fn: Callable[[], Awaitable[Any]], warmup: int = 50) -> l
 
 
 class _EchoProtocol(asyncio.Protocol):
-    """The floor: the least a length-prefixed msgpack RPC over this socket can
-    cost: decode the request map, encode a response with its id, write it."""
+    """The floor: a bare echo of each length-prefixed msgpack frame (the frame
+    goes back as it came; the client matches it by its ``id``). What is left
+    is the socket, the two event loops and the framing, the least any RPC
+    over this socket can cost; the daemon adds its decoding, dispatch and work."""
 
     def __init__(self) -> None:
         self.dec = FrameDecoder(1 << 20)
-        self.msg = msgspec.msgpack.Decoder()
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -468,9 +469,7 @@ class _EchoProtocol(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         assert self.transport is not None
         for body in self.dec.feed(data):
-            req = self.msg.decode(body)
-            self.transport.write(encode_frame(_ENCODER.encode(
-                {"id": req.get("id"), "result": {}})))
+            self.transport.write(encode_frame(body))
 
 
 async def _serve_echo(path: str) -> None:

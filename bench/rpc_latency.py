@@ -3,8 +3,9 @@
 For each loop type (uvloop and asyncio by default), in the same run:
 
 1. floor: a bare length-prefixed msgpack echo server on a Unix socket, in its
-   own process, on the same loop type: it decodes the request map and encodes a
-   response with its id (``bench/benchlib.py`` `_EchoProtocol`);
+   own process, on the same loop type: each request frame goes back as it
+   came, and the client matches it by its id (``bench/benchlib.py``
+   `_EchoProtocol`);
 2. daemon ``ping``;
 3. ``execute`` with ``wait`` of a no-op command (``bbd.commands:Noop``): one
    round trip to a finished Outcome;
