@@ -181,6 +181,23 @@ def rss_mb(pid: int) -> float:
     return math.nan
 
 
+_GC_OFF = "import gc\ngc.disable()\n"
+_GC_TRACE = """import atexit, gc, json, os, time
+_t = [0.0]
+_rec = []
+def _cb(phase, info):
+    if phase == "start":
+        _t[0] = time.perf_counter()
+    else:
+        _rec.append((info["generation"], time.perf_counter() - _t[0]))
+gc.callbacks.append(_cb)
+@atexit.register
+def _dump():
+    with open(os.environ["BBD_BENCH_GC_OUT"], "w") as f:
+        json.dump(_rec, f)
+"""
+
+
 def bench_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
@@ -224,11 +241,22 @@ class Daemon:
     def start(cls, robot: Path | str, *, loop: str = "uvloop", args: Sequence[str] = (),
               directory: Path | None = None, config: str | None = None,
               timeout: float = 30.0, python_args: Sequence[str] = (),
-              log_level: str = "info") -> Daemon:
+              log_level: str = "info", gc: str = "on") -> Daemon:
         """Start the daemon and wait for READY=1. `config` is daemon TOML text.
         `log_level` defaults to the daemon's own default (info: one line per
-        finished command), so the figures are what a user gets."""
+        finished command), so the figures are what a user gets.
+
+        `gc` is a diagnostic: ``"trace"`` records every garbage collection
+        (see `gc_pauses`), ``"off"`` disables the cyclic GC in the daemon;
+        both through a ``sitecustomize`` in the daemon's directory, so the
+        daemon's code is untouched."""
         d = directory or workdir()
+        extra_env: dict[str, str] = {}
+        if gc != "on":
+            (d / "sitecustomize.py").write_text(_GC_OFF if gc == "off" else _GC_TRACE)
+            path = os.pathsep.join([str(d), str(ROOT), *filter(None, [os.environ.get(
+                "PYTHONPATH")])])
+            extra_env = {"PYTHONPATH": path, "BBD_BENCH_GC_OUT": str(d / "gc.json")}
         sock = str(d / "bbd.sock")
         cmd = [sys.executable, *python_args, "-m", "bbd", "--robot", str(robot),
                "--socket", sock, "--loop", loop, "--log-level", log_level, *args]
@@ -240,7 +268,7 @@ class Daemon:
         with open(log_path, "wb") as log:
             t0 = time.monotonic()
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                    env=bench_env(nl.env()), cwd=d)
+                                    env=bench_env({**nl.env(), **extra_env}), cwd=d)
         self = cls(proc, d, sock, nl, log_path, t0, own_dir=directory is None)
         try:
             self.ready = nl.wait_for("READY=1", timeout=timeout, proc=proc)
@@ -257,6 +285,17 @@ class Daemon:
     def ready_s(self) -> float:
         assert self.ready is not None
         return self.ready.ts - self.started
+
+    def gc_pauses(self) -> dict[int, Dist]:
+        """Pause (ms) of every collection, by generation, of a daemon started
+        with ``gc="trace"``; read after `stop` (it is written at exit)."""
+        path = self.dir / "gc.json"
+        if not path.exists():
+            return {}
+        import json
+
+        rec = json.loads(path.read_text())
+        return {g: Dist.of([r[1] * 1e3 for r in rec if r[0] == g]) for g in (0, 1, 2)}
 
     def logs(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""

@@ -81,9 +81,10 @@ def wire_lateness(times: list[float], rate: float) -> tuple[Dist, int, float]:
     return Dist.of(late), missed, achieved
 
 
-def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str
-            ) -> dict[str, Any]:
-    with FeetechRig.start(rate_hz=rate) as rig, Daemon.start(rig.robot, loop=loop) as daemon:
+def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str,
+            gc: str = "on") -> dict[str, Any]:
+    with FeetechRig.start(rate_hz=rate) as rig, \
+            Daemon.start(rig.robot, loop=loop, gc=gc) as daemon:
         out = call_once(daemon.socket, "execute", {"command": "arm", "wait": True})
         if not out["ok"]:
             raise RuntimeError(f"arm failed: {out}")
@@ -161,11 +162,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 500.0])
     ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
     ap.add_argument("--reads", type=int, default=3000, help="sync reads timed in-process")
+    ap.add_argument("--gc", choices=["on", "off"], default="on",
+                    help="diagnostic: 'off' disables the daemon's cyclic GC (through a "
+                    "sitecustomize) to separate GC pauses from GIL contention")
     a = ap.parse_args(argv)
     window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
     header("Bus loop jitter (6 x STS3215, Feetech)", __doc__.split("\n\n", 1)[1]
            .rsplit("\n\n", 1)[0])
-    results = [run_one(rate, loaded, warmup, window, a.loop)
+    if a.gc == "off":
+        print("DIAGNOSTIC RUN: the daemon's garbage collector is disabled\n")
+    results = [run_one(rate, loaded, warmup, window, a.loop, a.gc)
                for rate in a.rates for loaded in (False, True)]
     rows = []
     for r in results:

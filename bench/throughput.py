@@ -13,7 +13,10 @@
    take part of the daemon's core.
 2. Sustained: 16 clients on one daemon for `--sustained` windows in a row,
    with the default ``result_ttl`` (300 s: every Outcome stays retained) and
-   with 1 s: commands/s, RSS and retained outcomes after each window.
+   with 1 s: commands/s, RSS and retained outcomes after each window, and the
+   daemon's garbage-collection pauses (every collection timed by a
+   ``gc.callbacks`` hook, installed through a ``sitecustomize`` in the
+   daemon's directory: the daemon's code is untouched).
 3. Fan-out: joint-state events per second delivered to 1, 10 and 50
    subscribers (one connection each, subscribed to ``["sensor"]``), without
    and with ``max_rate``. The source is the bench rig: six emulated STS3215
@@ -77,17 +80,23 @@ def commands(loop: str, clients: list[int], depth: int, warmup: float, window: f
     return rows, rates
 
 
-def sustained(windows: int, depth: int, window: float, log_level: str) -> list[list[Any]]:
+def sustained(windows: int, depth: int, window: float, log_level: str, gc: str = "trace"
+              ) -> tuple[list[list[Any]], list[list[Any]]]:
     """16 clients on one daemon for several windows in a row: throughput, RSS
-    and retained outcomes, with the default `result_ttl` (300 s) and with 1 s."""
+    and retained outcomes, with the default `result_ttl` (300 s) and with 1 s;
+    and the daemon's garbage-collection pauses over each run."""
+    import shutil
+
     from benchlib import call_once, rss_mb
 
     rows: list[list[Any]] = []
+    gc_rows: list[list[Any]] = []
     for ttl in (None, 1.0):
         d = workdir()
         config = None if ttl is None else f"result_ttl = {ttl}\n"
+        name = "300 s (default)" if ttl is None else f"{ttl:g} s"
         with Daemon.start(robot_file("noop.toml", d), directory=d, log_level=log_level,
-                          config=config) as daemon:
+                          config=config, gc=gc) as daemon:
             rss0 = rss_mb(daemon.pid)
             for i in range(windows):
                 w = in_client_process("commands", daemon.pid, path=daemon.socket, clients=16,
@@ -95,13 +104,16 @@ def sustained(windows: int, depth: int, window: float, log_level: str) -> list[l
                 r = w.result
                 st = call_once(daemon.socket, "stats")
                 rate = r["completed"] / r["seconds"]
-                rows.append(["300 s (default)" if ttl is None else f"{ttl:g} s", i + 1,
-                             f"{rate:,.0f}",
+                rows.append([name, i + 1, f"{rate:,.0f}",
                              f"{rate / w.daemon_cpu:,.0f}" if w.daemon_cpu > 0 else "-",
-                             f"{rss0:.0f}",
-                             f"{rss_mb(daemon.pid):.0f}", st["runtime"]["retained_outcomes"],
-                             load_avg()])
-    return rows
+                             f"{rss0:.0f}", f"{rss_mb(daemon.pid):.0f}",
+                             st["runtime"]["retained_outcomes"], load_avg()])
+        for gen, dist in daemon.gc_pauses().items():
+            if dist.n:
+                gc_rows.append([name, gen, dist.n, f"{dist.mean * dist.n:.0f}",
+                                f"{dist.p50:.2f}", f"{dist.p99:.1f}", f"{dist.max:.1f}"])
+        shutil.rmtree(d, ignore_errors=True)
+    return rows, gc_rows
 
 
 def profile(loop: str, clients: int, depth: int, warmup: float, window: float,
@@ -188,10 +200,16 @@ def main(argv: list[str] | None = None) -> int:
 
     if n_sustained:
         print("## Sustained load: 16 clients, one daemon, windows in a row\n")
+        srows, gc_rows = sustained(n_sustained, a.depth, window, a.log_level)
         print(table(["result_ttl", "window", "commands/s", "per daemon CPU-s",
                      "RSS MiB at start",
                      "RSS MiB after", "retained outcomes", "load"],
-                    sustained(n_sustained, a.depth, window, a.log_level)))
+                    srows))
+        print()
+        print("Garbage collection in the daemon over each sustained run (a gc.callbacks "
+              "hook installed by a sitecustomize in the daemon's directory):\n")
+        print(table(["result_ttl", "generation", "collections", "total ms", "p50 ms",
+                     "p99 ms", "max ms"], gc_rows))
         print()
 
     if not a.no_fanout:
