@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
 from bbd.config import ActuatorConfig, BusConfig
-from bbd.errors import BusFault
+from bbd.errors import BbdError, BusFault, ErrorKind
 from bbd.messages import BusState
 
 log = logging.getLogger("bbd.bus")
@@ -225,6 +225,30 @@ class Bus(abc.ABC):
         """
         raise NotImplementedError(f"{self.driver} bus has no bindable registers")
 
+    def check_param(self, actuator: str, register: str, value: int) -> Actuator:
+        """Refuse a bound-parameter write that `bindable` does not allow: an
+        unknown actuator or register, a value outside the register's range, or
+        a torque-off register while torque is on. Returns the actuator.
+
+        Example::
+
+            act = self.check_param("elbow", "p_gain", 32)   # then write it
+        """
+        act = next((a for a in self.actuators if a.name == actuator), None)
+        bound = self.bindable.get(register)
+        if act is None or bound is None:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {self.name}: no register "
+                           f"{register!r} of actuator {actuator!r}", argument="register",
+                           reason="unknown register", bus=self.name)
+        lo, hi = bound.minimum, bound.maximum
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"{register}: {value!r} is outside "
+                           f"{lo}..{hi}", argument="value", reason="out of range", min=lo, max=hi)
+        if bound.needs_torque_off and self.torque_on:
+            raise BbdError(ErrorKind.NOT_ALLOWED, f"{register} of {actuator} needs torque "
+                           "off", current_state="armed", allowed_states=["disarmed"])
+        return act
+
     def prepare_emergency(self) -> None:
         """Called on the bus thread at arm time: open whatever `emergency_stop`
         needs (for serial buses, a second fd on the same port)."""
@@ -312,8 +336,12 @@ class Bus(abc.ABC):
         if not self.alive():
             raise BusFault(self.name, "bus thread is not running", fault="down")
         self._ops.put((fn, fut))
-        self._wake.set()
+        self._wake_for_op()
         return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+
+    def _wake_for_op(self) -> None:
+        """An operation was queued: wake the thread if it is waiting."""
+        self._wake.set()
 
     async def arm(self, timeout: float = 2.0) -> None:
         """Goals := present positions, written, then torque on (never a jump to

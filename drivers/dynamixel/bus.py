@@ -70,7 +70,7 @@ from dynamixel_sdk import (
 )
 
 from bbd.config import BusConfig
-from bbd.errors import BbdError, BusFault, ErrorKind
+from bbd.errors import BusFault
 from drivers.base import Actuator, BindableRegister, Bus, Sample
 from drivers.dynamixel import codec
 from drivers.dynamixel.table import (
@@ -719,19 +719,8 @@ class DynamixelBus(Bus):
 
             await bus.call(lambda: bus.apply_param("elbow", "position_p_gain", 640))
         """
-        act = next((a for a in self.actuators if a.name == actuator), None)
-        bound = BOUND_REGISTERS.get(register)
-        if act is None or bound is None:
-            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {self.name}: no register "
-                           f"{register!r} of actuator {actuator!r}", argument="register",
-                           reason="unknown register", bus=self.name)
-        reg, top, _doc = bound
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
-            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"{register}: {value!r} is outside "
-                           f"0..{top}", argument="value", reason="out of range", min=0, max=top)
-        if reg.value.area is Area.EEPROM and self.torque_on:
-            raise BbdError(ErrorKind.NOT_ALLOWED, f"{register} of {actuator} needs torque "
-                           "off", current_state="armed", allowed_states=["disarmed"])
+        act = self.check_param(actuator, register, value)
+        reg = BOUND_REGISTERS[register][0]
         what = f"write {register}={value}"
         writers = {2: "write2ByteTxRx", 4: "write4ByteTxRx"}
         for attempt in range(self.config.retries + 1):

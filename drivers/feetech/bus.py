@@ -289,8 +289,13 @@ class FeetechBus(Bus):
 
     def scan(self, ids: Iterable[int] = range(codec.MAX_ID + 1)) -> list[ServoInfo]:
         """Ping every id in `ids` (default all, 0..253) and report the servos
-        that answer. Beats the heartbeat as it goes: a full scan takes about
-        254 x `timeout_ms`, longer than the watchdog allows for one tick.
+        that answer.
+
+        An absent id costs one status timeout: one ping, no retries (retrying
+        silence is what made a full scan take 254 x 3 timeouts). Only an id
+        that answered is read with retries. The heartbeat is beaten after
+        every id, so the watchdog sees a bus busy with a scan, not a stalled
+        one: no single step is longer than a few status timeouts.
 
         Example::
 
@@ -298,11 +303,24 @@ class FeetechBus(Bus):
         """
         found: list[ServoInfo] = []
         for servo_id in ids:
-            info = self.ping(servo_id)
-            if info is not None:
-                found.append(info)
             self.last_beat = time.monotonic()
+            if self._probe(servo_id):
+                info = self.ping(servo_id)
+                if info is not None:
+                    found.append(info)
+        self.last_beat = time.monotonic()
         return found
+
+    def _probe(self, servo_id: int) -> bool:
+        """One ping, one status timeout: does anything answer at `servo_id`?"""
+        try:
+            self._transact(codec.ping(servo_id), [servo_id], 0, check=False)
+        except BusFault as e:
+            if not e.transient:
+                raise
+            # silence is an absent id; a garbled reply is someone there
+            return e.fault != "timeout"
+        return True
 
     def apply_param(self, actuator: str, register: str, value: int) -> None:
         """Write a bound parameter to one servo's register and read it back.
@@ -312,19 +330,8 @@ class FeetechBus(Bus):
 
             await bus.call(lambda: bus.apply_param("shoulder_pan", "p_gain", 24))
         """
-        act = next((a for a in self.actuators if a.name == actuator), None)
-        bound = BOUND_REGISTERS.get(register)
-        if act is None or bound is None:
-            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"bus {self.name}: no register "
-                           f"{register!r} of actuator {actuator!r}", argument="register",
-                           reason="unknown register", bus=self.name)
-        reg, top, _doc = bound
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
-            raise BbdError(ErrorKind.INVALID_ARGUMENT, f"{register}: {value!r} is outside "
-                           f"0..{top}", argument="value", reason="out of range", min=0, max=top)
-        if reg.reg.area is Area.EEPROM and self.torque_on:
-            raise BbdError(ErrorKind.NOT_ALLOWED, f"{register} of {actuator} needs torque "
-                           "off", current_state="armed", allowed_states=["disarmed"])
+        act = self.check_param(actuator, register, value)
+        reg = BOUND_REGISTERS[register][0]
         m = self.models[act.joint]
         r = reg.reg
 

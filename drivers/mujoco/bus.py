@@ -41,10 +41,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import queue
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future as ThreadFuture
 from dataclasses import dataclass
 from enum import StrEnum
@@ -74,7 +73,7 @@ T = TypeVar("T")
 
 #: time the motion profile takes to reach its cruise velocity (s): the
 #: acceleration is velocity / ACCEL_TIME, like a servo's profile acceleration
-ACCEL_TIME = 0.05
+ACCEL_TIME = 0.1
 #: share of an actuator's force limit the profile may spend on acceleration
 #: (at the joint's inertia in qpos0): the rest is for gravity, friction and the
 #: servo's own tracking. A profile that brakes harder than the motor can is not
@@ -404,28 +403,11 @@ class MujocoBus(Bus):
             self._check_faults(reads=False)
             self._run_ops()
 
-    def _run_ops(self) -> None:
-        while True:
-            try:
-                fn, fut = self._ops.get_nowait()
-            except queue.Empty:
-                return
-            if fut.set_running_or_notify_cancel():
-                try:
-                    fut.set_result(fn())
-                except BaseException as e:
-                    fut.set_exception(e)
-
-    async def call(self, fn: Callable[[], T], timeout: float | None = 5.0) -> T:
-        """As `Bus.call`, and wakes an idle lockstep thread so the operation
-        runs without waiting for a step."""
-        fut: ThreadFuture[T] = ThreadFuture()
-        if not self.alive():
-            raise BusFault(self.name, "bus thread is not running", fault="down")
-        self._ops.put((fn, fut))
+    def _wake_for_op(self) -> None:
+        # an idle lockstep thread waits on the step condition, not the tick event
+        super()._wake_for_op()
         with self._cond:
             self._cond.notify_all()
-        return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
 
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()

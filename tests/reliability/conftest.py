@@ -22,7 +22,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bbd_rel import Bbd, start
 
 FUZZ_EXAMPLES = int(os.environ.get("BBD_FUZZ_EXAMPLES", "300"))
-SOAK_SECONDS = float(os.environ.get("BBD_SOAK_SECONDS", "15"))
 
 settings.register_profile(
     "bbd-rel", max_examples=FUZZ_EXAMPLES, deadline=None,

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 from bbd_rel import Bbd, new_dir, settle, start, until, write_robot
-from conftest import SOAK_SECONDS
+from relsettings import SOAK_SECONDS
 
 from bbctl.base import ClientError, RpcError
 from drivers.emulation import PtyLink
