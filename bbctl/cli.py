@@ -37,7 +37,7 @@ from bbctl.base import ClientError, CommandFailed, ConnectError, ConnectionLost,
 
 if TYPE_CHECKING:
     from bbctl.sync import SyncClient
-    from bbd.rpc.schema import CommandInfo, Event, Outcome
+    from bbd.rpc.schema import ArgumentInfo, CommandInfo, Event, Outcome
 
 
 class Exit(IntEnum):
@@ -161,32 +161,32 @@ class Live:
 
 # --------------------------------------------------------------------------- argument values
 
-_UNITS = {
-    "deg": math.pi / 180.0,
-    "°": math.pi / 180.0,
-    "rad": 1.0,
-    "mm": 1e-3,
-    "cm": 1e-2,
-    "m": 1.0,
-    "s": 1.0,
-    "ms": 1e-3,
-}
-
-
 def parse_float(text: str) -> float:
-    """A float, with an optional unit suffix converted to SI (``30deg``, ``45 mm``)."""
-    t = text.strip()
-    for unit in sorted(_UNITS, key=len, reverse=True):
-        if t.endswith(unit) and t[: -len(unit)].strip():
-            head = t[: -len(unit)].strip()
-            try:
-                return float(head) * _UNITS[unit]
-            except ValueError:
-                break
+    """A float, with an optional unit suffix converted to SI (``30deg``,
+    ``45 mm``, ``30deg/s``): the robot file's unit table (`bbd.units`)."""
+    from bbd.units import parse_number
+
     try:
-        return float(t)
+        return parse_number(text)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def float_argument(text: str) -> float | str:
+    """A float argument's value: a plain number as a float; a number with a
+    unit checked here (a typo is a usage error) but sent as written, so the
+    daemon converts it with the same table for every client.
+
+    Example::
+
+        float_argument("0.5")       # 0.5
+        float_argument("30deg/s")   # "30deg/s"
+    """
+    try:
+        return float(text)
     except ValueError:
-        raise UsageError(f"{text!r} is not a number") from None
+        parse_float(text)
+        return text.strip()
 
 
 _TRUE = {"true", "yes", "on", "1", "y"}
@@ -198,11 +198,12 @@ def parse_value(text: str, typ: str | None) -> Any:
 
     Example::
 
-        parse_value("30deg", "float")     # 0.5235...
+        parse_value("1.5", "float")       # 1.5
+        parse_value("30deg", "float")     # "30deg" (the daemon converts it)
         parse_value('{"j1": 0.1}', "map") # {'j1': 0.1}
     """
     if typ == "float":
-        return parse_float(text)
+        return float_argument(text)
     if typ == "int":
         try:
             return int(text, 0)
@@ -361,16 +362,24 @@ def cmd_commands(c: Ctx) -> int:
     def human() -> str:
         rows = []
         for cmd in cmds:
-            args = " ".join(
-                (f"{n}:{a.type}" if a.required else f"[{n}:{a.type}={_short(a.default, 12)}]")
-                for n, a in cmd.arguments.items()
-            )
+            args = " ".join(_arg_usage(n, a) for n, a in cmd.arguments.items())
             rows.append([cmd.name, cmd.category, ",".join(cmd.allowed_states),
                          "-" if cmd.timeout is None else f"{cmd.timeout:g}s", args or "-"])
         return table(rows, ["command", "category", "allowed in", "timeout", "arguments"])
 
     c.out(human, cmds)
     return Exit.OK
+
+
+def _arg_usage(name: str, a: ArgumentInfo) -> str:
+    """``x:float``, ``[n:int=3]``, ``[times:int=2 of 1|2|3]``: required bare,
+    optional in brackets with the default, and the allowed values when declared."""
+    text = f"{name}:{a.type}"
+    if not a.required:
+        text += f"={_short(a.default, 12)}"
+    if a.choices:
+        text += " of " + "|".join(_short(x, 12) for x in a.choices)
+    return text if a.required else f"[{text}]"
 
 
 def _print_outcome(c: Ctx, out: Outcome) -> int:
@@ -402,16 +411,27 @@ def cmd_run(c: Ctx) -> int:
     return _print_outcome(c, c.client.execute_wait(ns.command, args, ns.timeout))
 
 
-def _run_named(c: Ctx, name: str) -> int:
-    return _print_outcome(c, c.client.execute_wait(name, {}, c.ns.timeout))
+def _run_named(c: Ctx, name: str, already: str) -> int:
+    """Run `arm`/`disarm`. Refused because the robot is already where the
+    command would take it (`already`, a safety state): say so and succeed,
+    the way `systemctl start` of a running unit does."""
+    try:
+        out = c.client.execute_wait(name, {}, c.ns.timeout)
+    except RpcError as e:
+        if e.kind != "not_allowed" or c.client.state().safety != already:
+            raise
+        c.out(f"already {already}", {"command": name, "ok": True, "already": True,
+                                      "safety": already})
+        return Exit.OK
+    return _print_outcome(c, out)
 
 
 def cmd_arm(c: Ctx) -> int:
-    return _run_named(c, "arm")
+    return _run_named(c, "arm", "armed")
 
 
 def cmd_disarm(c: Ctx) -> int:
-    return _run_named(c, "disarm")
+    return _run_named(c, "disarm", "disarmed")
 
 
 def cmd_await(c: Ctx) -> int:
@@ -588,15 +608,38 @@ def cmd_bus(c: Ctx) -> int:
         result = c.client.call("bus.list")
         c.out(lambda: table(_flatten(result)), result)
         return Exit.OK
+    if not ns.bus:
+        raise UsageError(f"bus {ns.action} BUS" + (" ID" if ns.action == "ping" else ""))
     if ns.action == "scan":
-        result = c.client.call("bus.scan", {"bus": ns.bus})
-    else:
-        if ns.id is None:
-            raise UsageError("bus ping BUS ID")
-        result = c.client.call("bus.ping", {"bus": ns.bus, "id": ns.id})
-    c.out(lambda: table(_flatten(result)) if isinstance(result, dict) else _cell(result),
-          result)
+        servos = c.client.call("bus.scan", {"bus": ns.bus})
+        c.out(lambda: _servo_table(servos) or f"no servo answered on bus {ns.bus}", servos)
+        return Exit.OK
+    if ns.id is None:
+        raise UsageError("bus ping BUS ID")
+    info = c.client.call("bus.ping", {"bus": ns.bus, "id": ns.id})
+    if info is None:
+        # the bus worked, the servo did not answer: the operation failed
+        if c.json:
+            print(_json(None))
+        print(f"bbctl: no answer from id {ns.id} on bus {ns.bus}", file=sys.stderr)
+        return Exit.FAILED
+    c.out(lambda: _servo_table([info]), info)
     return Exit.OK
+
+
+_SERVO_COLUMNS = ("id", "model", "model_number", "firmware", "error")
+
+
+def _servo_table(servos: Any) -> str:
+    """`bus scan`/`bus ping` results (a list of servo records) as a table;
+    keys a driver adds beyond the usual ones become extra columns."""
+    if not isinstance(servos, list):
+        return table(_flatten(servos))
+    records = [s for s in servos if isinstance(s, dict)]
+    extra = sorted({k for s in records for k in s} - set(_SERVO_COLUMNS))
+    columns = [k for k in _SERVO_COLUMNS if any(k in s for s in records)] + extra
+    return table([[s.get(k) for k in columns] for s in records],
+                 [k.replace("_", " ") for k in columns])
 
 
 # --------------------------------------------------------------------------- parser
@@ -690,7 +733,8 @@ def refusal_message(e: RpcError, method_hint: str = "") -> str:
     if e.kind == "forbidden":
         return f"{e.message} (ask to be added to the bbd group or [access] operators)"
     if e.kind == "timeout" and "id" in e.data:
-        return f"{e.message}; still running as {e.data['id']} (bbctl await {e.data['id']})"
+        # the daemon's message already says "<id> still running after <t> s"
+        return f"{e.message}; wait for it with: bbctl await {e.data['id']}"
     return e.message
 
 

@@ -7,7 +7,7 @@ Example::
 
     with SyncClient() as c:                      # $BBD_SOCKET or /run/bbd/bbd.sock
         print(c.state().state)                   # "disarmed"
-        out = c.execute("arm", wait=True)        # Outcome(ok=True, ...)
+        out = c.execute_wait("arm")              # Outcome(ok=True, ...)
         for ev in c.subscribe(["state_machine"]).events(timeout=1.0):
             print(ev.topic, ev.payload)
 """

@@ -56,6 +56,7 @@ from bbd.errors import BbdError, ErrorKind
 from bbd.messages import CommandEvent, CommandStatus
 from bbd.pubsub import Message, PubSub, Subscription, TypeFilter
 from bbd.robot import ArgType, ArgumentSpec, CommandSpec, Robot
+from bbd.units import parse_number
 
 if TYPE_CHECKING:
     from bbd.safety import Safety, SafetyState
@@ -194,15 +195,24 @@ _PY_TYPES: dict[ArgType, str] = {
 
 
 def check_argument(spec: ArgumentSpec, value: Any) -> tuple[Any, str]:
-    """(converted value, "") or (None, reason). Floats accept integers.
+    """(converted value, "") or (None, reason). Floats accept integers and
+    unit strings (converted to SI, as in the robot file).
 
     Example::
 
-        check_argument(ArgumentSpec("s", ArgType.FLOAT), 2)   # (2.0, "")
+        check_argument(ArgumentSpec("s", ArgType.FLOAT), 2)         # (2.0, "")
+        check_argument(ArgumentSpec("v", ArgType.FLOAT), "30deg/s")  # (0.5235..., "")
     """
     t = spec.type
     ok: bool
     if t is ArgType.FLOAT:
+        if isinstance(value, str):
+            # "30deg/s" reaches the daemon as text from any client; units
+            # parse as they do in the robot file (to SI)
+            try:
+                value = parse_number(value)
+            except ValueError as e:
+                return None, f"expected a number or a number with a unit: {e}"
         ok = isinstance(value, int | float) and not isinstance(value, bool)
         if ok:
             value = float(value)

@@ -21,7 +21,6 @@ import re
 import tomllib
 import typing
 from collections.abc import Mapping, Sequence
-from enum import StrEnum
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -47,6 +46,7 @@ from bbd.robot import (
     Robot,
     Topology,
 )
+from bbd.units import QUANTITY, UNITS, Dimension
 
 T = TypeVar("T")
 
@@ -129,47 +129,10 @@ class SimulationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True)
 # ---- units ---------------------------------------------------------------------------------
 
 
-class Dimension(StrEnum):
-    """What a numeric field measures; decides which unit strings it accepts."""
+# Dimension, UNITS and the quantity pattern live in bbd.units (dependency-free,
+# so bbctl parses unit strings with the same table); re-exported here.
+_QUANTITY = QUANTITY
 
-    ANGLE = "angle"
-    LENGTH = "length"
-    ANGULAR_VELOCITY = "angular velocity"
-    VELOCITY = "velocity"
-    MASS = "mass"
-    TORQUE = "torque"
-    FORCE = "force"
-    TIME = "time"
-
-
-_DEG = math.pi / 180.0
-#: unit -> (dimension, factor to SI). Keys are matched after removing spaces.
-UNITS: dict[str, tuple[Dimension, float]] = {
-    "rad": (Dimension.ANGLE, 1.0),
-    "deg": (Dimension.ANGLE, _DEG),
-    "°": (Dimension.ANGLE, _DEG),
-    "m": (Dimension.LENGTH, 1.0),
-    "cm": (Dimension.LENGTH, 0.01),
-    "mm": (Dimension.LENGTH, 0.001),
-    "rad/s": (Dimension.ANGULAR_VELOCITY, 1.0),
-    "deg/s": (Dimension.ANGULAR_VELOCITY, _DEG),
-    "°/s": (Dimension.ANGULAR_VELOCITY, _DEG),
-    "rpm": (Dimension.ANGULAR_VELOCITY, 2.0 * math.pi / 60.0),
-    "m/s": (Dimension.VELOCITY, 1.0),
-    "cm/s": (Dimension.VELOCITY, 0.01),
-    "mm/s": (Dimension.VELOCITY, 0.001),
-    "kg": (Dimension.MASS, 1.0),
-    "g": (Dimension.MASS, 0.001),
-    "N*m": (Dimension.TORQUE, 1.0),
-    "N·m": (Dimension.TORQUE, 1.0),
-    "Nm": (Dimension.TORQUE, 1.0),
-    "N": (Dimension.FORCE, 1.0),
-    "s": (Dimension.TIME, 1.0),
-    "ms": (Dimension.TIME, 0.001),
-    "min": (Dimension.TIME, 60.0),
-}
-
-_QUANTITY = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(.*?)\s*$")
 
 Number = float | str
 

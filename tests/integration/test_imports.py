@@ -34,6 +34,21 @@ def test_bbctl_and_its_cli_import_none_of_the_daemon() -> None:
     assert {"bbd.rpc.schema", "bbd.rpc.framing"} <= cli
 
 
+#: the only daemon-side modules bbctl may load: the wire, the error kinds and
+#: the dependency-free unit table
+BBCTL_MAY_LOAD = {"bbd", "bbd.errors", "bbd.rpc", "bbd.rpc.framing", "bbd.rpc.schema",
+                  "bbd.units"}
+
+
+def test_unit_parsing_in_bbctl_pulls_in_only_the_unit_table() -> None:
+    mods = _loaded("from bbctl.cli import main, parse_args_kv\n"
+                   "parse_args_kv(['x=30deg/s', 'p.j=1mm'], None)")
+    assert "bbd.units" in mods
+    assert {m for m in mods if m == "bbd" or m.startswith("bbd.")} <= BBCTL_MAY_LOAD
+    bad = sorted(m for m in mods for f in FORBIDDEN if m == f or m.startswith(f + "."))
+    assert bad == []
+
+
 def test_async_client_imports_none_of_the_daemon() -> None:
     mods = _loaded("from bbctl.client import Client")
     bad = sorted(m for m in mods for f in FORBIDDEN if m == f or m.startswith(f + "."))
