@@ -212,9 +212,10 @@ def test_soak_mixed_load_with_bus_faults_loses_and_leaks_nothing() -> None:
     try:
         # warm-up: the same load until the allocator's pools, the bounded
         # id memory (seen_ids) and the queues reach their working size; RSS
-        # measured from its end (measured: it levels off after ~20 s of load)
+        # measured from its end (measured: it levels off after ~20 s of load;
+        # an 8 s warm-up left 2.07 MB of growth on a loaded machine)
         warm = Load(d)
-        warm.run(max(8.0, SOAK_SECONDS / 3), pull_a_servo, every=2.0)
+        warm.run(max(20.0, SOAK_SECONDS / 3), pull_a_servo, every=2.0)
         warm.check()
         tasks0, rss0 = _settled(d)
         soak = Load(d)
