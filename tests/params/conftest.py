@@ -15,9 +15,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "integration"))
 sys.path.insert(0, str(HERE))  # params_handlers, paramtest
 
-from paramtest import ARM_ROBOT, PARAMS_ROBOT  # noqa: E402
-
 from bbd_itest import Daemon, start_daemon  # noqa: E402
+from paramtest import PARAMS_ROBOT  # noqa: E402
 
 
 @pytest.fixture
