@@ -18,6 +18,7 @@ import importlib
 import inspect
 import math
 import re
+import sys
 import tomllib
 import typing
 from collections.abc import Mapping, Sequence
@@ -106,6 +107,10 @@ class ActuatorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # position servo gains, used by the simulation and drivers that take them
     kp: float | None = None
     kv: float | None = None
+
+
+#: what ``[simulation] engine`` may name
+SIMULATION_ENGINES = ("mujoco",)
 
 
 class SimulationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -369,13 +374,51 @@ def _table(value: Any, path: str, file: str) -> dict[str, Any]:
 # ---- building the Robot ----------------------------------------------------------------------
 
 
+def handlers_importable_from(folder: Path) -> None:
+    """Put a robot file's folder first on ``sys.path`` (once), the way
+    ``python script.py`` puts the script's: a ``nod.py`` next to the robot
+    file is found as handler ``nod:...`` without PYTHONPATH. It stays there,
+    so a handler may import its own helpers later, at run time.
+
+    Example::
+
+        handlers_importable_from(Path("/etc/bbd/robots"))
+    """
+    entry = str(folder)
+    if entry not in sys.path:
+        sys.path.insert(0, entry)
+        importlib.invalidate_caches()
+
+
 class _Builder:
     def __init__(self, raw: RobotFile, file: str) -> None:
         self.raw = raw
         self.file = file
+        #: the robot file's folder, importable for its handlers (set by `build`)
+        self.source_dir: Path | None = None
 
     def err(self, path: str, message: str) -> ConfigError:
         return ConfigError(self.file, path, message)
+
+    def check_positive(self, path: str, value: float) -> None:
+        if not (math.isfinite(value) and value > 0):
+            raise self.err(path, f"expected a number greater than 0, got {value!r}")
+
+    def check_bus(self, path: str, bus: BusConfig) -> None:
+        """What the loop and the drivers divide by or dispatch on: a known
+        driver, a positive rate and timeout (a typo here used to pass the
+        check and crash the daemon at startup)."""
+        # drivers imports bbd.config itself: only its name table, and lazily
+        from drivers import DRIVERS
+
+        if bus.driver not in DRIVERS:
+            raise self.err(path + ".driver", f"unknown driver {bus.driver!r}; expected one "
+                           "of: " + ", ".join(DRIVERS))
+        self.check_positive(path + ".rate_hz", bus.rate_hz)
+        self.check_positive(path + ".timeout_ms", bus.timeout_ms)
+        for key in ("retries", "stall_ticks", "degraded_after"):
+            if getattr(bus, key) < 0:
+                raise self.err(f"{path}.{key}", f"expected at least 0, got {getattr(bus, key)}")
 
     def q(self, value: Any, dim: Dimension, path: str) -> float:
         return parse_quantity(value, dim, path, self.file)
@@ -554,6 +597,8 @@ class _Builder:
         module_name, sep, attr = ref.partition(":")
         if not sep or not module_name or not attr:
             raise self.err(path, f"expected 'module:attr', got {ref!r}")
+        if self.source_dir is not None:
+            handlers_importable_from(self.source_dir)
         try:
             module = importlib.import_module(module_name)
         except Exception as e:  # any import failure is a config error
@@ -657,6 +702,8 @@ class _Builder:
         from bbd.commands import Arm, Disarm
 
         raw = self.raw
+        if source is not None:
+            self.source_dir = source.parent
         topology = self.topology(source)
         states = self.states()
         if raw.initial_state not in states or raw.initial_state == DISARMED:
@@ -676,6 +723,8 @@ class _Builder:
                                "the arm command must be allowed in 'disarmed'")
         buses = {name: convert(_table(v, f"buses.{name}", self.file), BusConfig,
                                f"buses.{name}", self.file) for name, v in raw.buses.items()}
+        for name, b in buses.items():
+            self.check_bus(f"buses.{name}", b)
         actuators: dict[str, ActuatorConfig] = {}
         driven: dict[str, str] = {}
         ids: dict[tuple[str, int], str] = {}
@@ -704,6 +753,11 @@ class _Builder:
         simulation = None
         if raw.simulation is not None:
             simulation = convert(raw.simulation, SimulationConfig, "simulation", self.file)
+            if simulation.engine not in SIMULATION_ENGINES:
+                raise self.err("simulation.engine", f"unknown engine {simulation.engine!r}; "
+                               "expected one of: " + ", ".join(SIMULATION_ENGINES))
+            for key in ("rate_hz", "timestep"):
+                self.check_positive(f"simulation.{key}", getattr(simulation, key))
         parameters = self.parameters(commands, actuators, buses)
         return Robot(name=raw.name, topology=topology, states=states,
                      initial_state=raw.initial_state, categories=categories,

@@ -252,7 +252,44 @@ def load(opts: Options) -> Loaded:
         # a relative `robot` in a config file is relative to that file
         robot_file = str(Path(cfg_file).resolve().parent / robot_file)
     robot = load_robot(robot_file)
+    if not opts.sim:
+        # under --sim the hardware buses are never built (nor their SDKs imported)
+        check_buses(robot, robot_file)
     return Loaded(cfg, cfg_file, robot, robot_file)
+
+
+def check_buses(robot: Robot, file: str) -> None:
+    """Construct every ``[buses.*]`` object without starting it: the driver
+    constructors check what only the driver knows (servo models, channels,
+    pulse widths, tick ranges). Their refusal becomes a `ConfigError` naming
+    the key: ``actuators.<name>.model`` for a model, ``actuators.<name>`` for
+    another actuator problem, else ``buses.<name>``.
+
+    Example::
+
+        check_buses(load_robot("arm.toml"), "arm.toml")   # ConfigError on a typo'd model
+    """
+    from bbd.hardware import resolve_actuators
+    from drivers import bus_class
+
+    for name, cfg in robot.buses.items():
+        if cfg.driver == "mujoco":
+            continue  # built from the whole robot by --sim, never from a bus entry alone
+        acts = resolve_actuators(robot, name)
+        try:
+            bus_class(cfg.driver)(name, cfg, acts)
+        except ImportError as e:
+            raise ConfigError(file, f"buses.{name}.driver", f"the {cfg.driver} driver "
+                              f"cannot be loaded: {e}") from None
+        except BbdError as e:
+            device = e.data.get("device")
+            act = next((a for a in acts if device is not None and a.id == device), None)
+            path = f"buses.{name}"
+            if act is not None:
+                path = f"actuators.{act.name}"
+                if "model" in e.message.lower():
+                    path += ".model"
+            raise ConfigError(file, path, e.message) from None
 
 
 def needs_hardware(robot: Robot, opts: Options) -> bool:
@@ -315,8 +352,11 @@ class Daemon:
             log.error("cannot start: %s", e)
             await self.shutdown(started=False)
             return EXIT_FAILED
-        except Exception:
-            log.exception("cannot start")
+        except Exception as e:
+            # a bug, not a user's mistake: one line for the user, the traceback
+            # for whoever runs with --log-level debug
+            log.error("cannot start: %s: %s", type(e).__name__, e)
+            log.debug("cannot start", exc_info=True)
             await self.shutdown(started=False)
             return EXIT_FAILED
         await self._stop.wait()
@@ -788,6 +828,9 @@ def check_config(opts: Options) -> int:
         return EXIT_FAILED
     except OSError as e:
         print(f"bbd: cannot read: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except Exception as e:  # a handler module that raises on import, say
+        print(f"bbd: invalid: {type(e).__name__}: {e}", file=sys.stderr)
         return EXIT_FAILED
     print(f"ok: {summary(loaded)}")
     return EXIT_OK

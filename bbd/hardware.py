@@ -467,17 +467,51 @@ class Hardware:
 # ---- construction -------------------------------------------------------------------------
 
 
-def _sim_bus(robot: Robot, sim: SimOptions) -> Bus:
+def _sim_actuators(robot: Robot) -> list[Actuator]:
+    """The robot's actuators, plus a default position actuator for every
+    movable joint that has none: a topology-only robot moves in simulation
+    (gains from ``[simulation]`` kp/kv, limits from the joint)."""
+    from bbd.config import ActuatorConfig
+
+    acts = resolve_actuators(robot)
+    driven = {a.joint for a in acts}
+    names = {a.name for a in acts}
+    next_id = max((a.id for a in acts), default=0) + 1
+    for jname, joint in robot.topology.joints.items():
+        if not joint.movable or jname in driven:
+            continue
+        name = jname if jname not in names else f"sim_{jname}"
+        lim = joint.limit
+        acts.append(Actuator(
+            name=name,
+            joint=jname,
+            config=ActuatorConfig(bus="sim", joint=jname, id=next_id),
+            lower=lim.lower if lim.lower is not None else -math.inf,
+            upper=lim.upper if lim.upper is not None else math.inf,
+            max_velocity=lim.velocity,
+            max_effort=lim.effort,
+            joint_type=joint.type.value,
+        ))
+        names.add(name)
+        next_id += 1
+    return acts
+
+
+def _sim_bus(robot: Robot, sim: SimOptions) -> Bus | None:
+    """The MuJoCo bus for the whole robot; None when no joint moves."""
     from bbd.config import SimulationConfig
     from drivers.mujoco.bus import MujocoBus
 
+    actuators = _sim_actuators(robot)
+    if not actuators:
+        return None
     simcfg = robot.simulation or SimulationConfig()
     # No hardware to protect from a late tick, and a busy laptop is late often:
     # a simulated bus counts as stalled only after half a second.
     cfg = BusConfig(driver="mujoco", rate_hz=simcfg.rate_hz, stall_min_ms=500.0)
     source = Path(robot.source) if robot.source is not None else Path.cwd() / "robot.toml"
     return MujocoBus(
-        "sim", cfg, resolve_actuators(robot),
+        "sim", cfg, actuators,
         topology=robot.topology, simulation=simcfg, robot_dir=source.parent,
         speed=sim.speed, lockstep=sim.lockstep,
     )
@@ -505,8 +539,9 @@ async def build_hardware(
     buses: dict[str, Bus] = {}
     keep: list[Any] = []
     if sim is not None:
-        if robot.actuators:
-            buses["sim"] = await asyncio.to_thread(_sim_bus, robot, sim)
+        sim_bus = await asyncio.to_thread(_sim_bus, robot, sim)
+        if sim_bus is not None:
+            buses["sim"] = sim_bus
     else:
         workdir = Path(tempfile.mkdtemp(prefix="bbd-emu-", dir="/tmp")) if emulate else None
         for name, cfg in robot.buses.items():

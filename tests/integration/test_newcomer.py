@@ -8,7 +8,6 @@ import math
 import re
 import subprocess
 import sys
-import textwrap
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -159,5 +158,135 @@ def test_ping_of_an_absent_id_fails(emulated: Daemon) -> None:
     assert ok.returncode == 0 and "sts3215" in ok.stdout, ok.stderr
 
 
-def _unused(*_: Any) -> None:
-    textwrap.dedent("")
+# ---- 8. --check-config catches what used to crash the daemon at startup ------------------------
+
+
+@pytest.mark.parametrize(("old", "new", "key"), [
+    ('driver = "feetech"', 'driver = "feetch"', "buses.arm.driver: unknown driver 'feetch'"),
+    ("baudrate = 1_000_000\nrate_hz = 100", "baudrate = 1_000_000\nrate_hz = 0",
+     "buses.arm.rate_hz: expected a number greater than 0"),
+    ('id = 1\nmodel = "sts3215"', 'id = 1\nmodel = "sts9999"',
+     "actuators.shoulder_pan.model: bus arm: shoulder_pan: unknown Feetech model 'sts9999'"),
+    ('engine = "mujoco"', 'engine = "gazebo"',
+     "simulation.engine: unknown engine 'gazebo'; expected one of: mujoco"),
+])
+def test_check_config_refuses_what_startup_would(tmp_path: Path, old: str, new: str,
+                                                 key: str) -> None:
+    text = SO101.read_text()
+    assert old in text
+    robot = tmp_path / "so101.toml"
+    robot.write_text(text.replace(old, new, 1))
+    r = bbd("--check-config", "--robot", str(robot))
+    assert r.returncode == 1 and r.stdout == ""
+    assert r.stderr.strip() == f"bbd: invalid: {robot}: {key}" or key in r.stderr, r.stderr
+    # and starting it fails the same way: one <3> line, no traceback
+    start = bbd("--robot", str(robot), "--socket", str(tmp_path / "s.sock"))
+    assert start.returncode == 1
+    assert "Traceback" not in start.stderr
+    errors = [ln for ln in start.stderr.splitlines() if ln.startswith("<3>")]
+    assert len(errors) == 1 and key in errors[0], start.stderr
+
+
+def test_startup_bug_is_one_line_not_a_traceback(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Not a config mistake but a bug somewhere in startup: still one <3> line."""
+    import asyncio
+
+    from bbd import daemon
+
+    async def broken(self: daemon.Daemon, robot: Any) -> Any:
+        raise RuntimeError("something nobody expected")
+
+    monkeypatch.setattr(daemon.Daemon, "_build_runtime", broken)
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    daemon.setup_logging("info")
+    opts = daemon.parse_args(["--robot", str(SO101), "--sim",
+                              "--socket", str(tmp_path / "s.sock")])
+    assert asyncio.run(daemon.Daemon(opts).run()) == daemon.EXIT_FAILED
+    err = capfd.readouterr().err
+    assert "Traceback" not in err, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("<3>")]
+    assert errors == ["<3>bbd: cannot start: RuntimeError: something nobody expected"], err
+
+
+# ---- 9, 10. a topology-only robot with its own handler, under --sim ------------------------------
+
+TOPOLOGY_ONLY = """
+name = "tiny"
+initial_state = "idle"
+
+[commands.arm]
+handler = "bbd.commands:Arm"
+allowed_states = ["disarmed"]
+
+[commands.disarm]
+handler = "bbd.commands:Disarm"
+allowed_states = ["idle"]
+cancel = ["*"]
+
+[commands.move_to]
+handler = "bbd.commands:MoveTo"
+allowed_states = ["idle"]
+timeout = 20.0
+
+[commands.wave]
+handler = "tinyhandlers:wave"
+allowed_states = ["disarmed", "idle"]
+
+[links.base]
+mass = 1.0
+[links.arm]
+mass = 0.1
+[links.hand]
+mass = 0.05
+
+[joints.j1]
+type = "revolute"
+parent = "base"
+child = "arm"
+axis = [0, 0, 1]
+limit = { lower = "-90 deg", upper = "90 deg", velocity = "180 deg/s", effort = 5.0 }
+
+[joints.j2]
+type = "revolute"
+parent = "arm"
+child = "hand"
+origin = { xyz = [0.1, 0, 0] }
+axis = [0, 1, 0]
+limit = { lower = "-90 deg", upper = "90 deg", velocity = "180 deg/s", effort = 5.0 }
+"""
+
+HANDLERS = '''
+async def wave(goal, ctx):
+    return {"waved": True}
+'''
+
+
+@pytest.fixture
+def tiny(tmp_path: Path) -> Path:
+    folder = tmp_path / "robots"
+    folder.mkdir()
+    (folder / "tiny.toml").write_text(TOPOLOGY_ONLY)
+    (folder / "tinyhandlers.py").write_text(HANDLERS)
+    return folder / "tiny.toml"
+
+
+def test_handler_next_to_the_robot_file_is_found(tiny: Path, tmp_path: Path) -> None:
+    # neither the cwd nor PYTHONPATH holds the robot's folder
+    r = bbd("--check-config", "--robot", str(tiny), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("ok: ")
+
+
+def test_topology_only_robot_moves_in_simulation(daemon_factory: Any, tiny: Path) -> None:
+    d = daemon_factory(robot=tiny, args=("--sim",), timeout=60.0)
+    joints = json.loads(bbctl(d, "joints", "--json").stdout)
+    assert set(joints) == {"j1", "j2"}
+    assert bbctl(d, "run", "wave").returncode == 0
+    assert bbctl(d, "arm").returncode == 0
+    r = bbctl(d, "run", "move_to", "positions.j1=30deg", "positions.j2=-20deg", "--json")
+    assert r.returncode == 0, r.stderr
+    joints = json.loads(bbctl(d, "joints", "--json").stdout)
+    assert abs(joints["j1"]["position"] - math.radians(30)) < 0.05, joints
+    assert abs(joints["j2"]["position"] + math.radians(20)) < 0.05, joints
