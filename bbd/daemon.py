@@ -337,7 +337,9 @@ class Daemon:
         #: startup finished (READY=1 sent); SIGHUP is honoured from then on
         self.serving = False
         self._tasks: set[asyncio.Task[Any]] = set()
-        self._status_sub: Any = None
+        self._status_subs: list[Any] = []
+        self._status_pending = False
+        self._status_sent = ""  # the last STATUS= text, not repeated
         self.loop_lag = _LagMeter()
 
     # ---- entry
@@ -425,7 +427,8 @@ class Daemon:
             log.info("listening on %s", self.socket_path)
 
         self._watch_status()
-        self.notifier.ready(self.status_text())
+        self._status_sent = self.status_text()
+        self.notifier.ready(self._status_sent)
         self.serving = True
         self._start_watchdog()
         log.info("ready: %s", self.status_text())
@@ -576,7 +579,8 @@ class Daemon:
         finally:
             self._reloading = False
             if notifier is not None:
-                notifier.ready(self.status_text())
+                self._status_sent = self.status_text()
+                notifier.ready(self._status_sent)
 
     async def _apply(self, new: Loaded) -> None:
         from bbd.rpc.server import AccessPolicy, Limits
@@ -617,11 +621,28 @@ class Daemon:
 
     # ---- status and watchdog
     def status_text(self) -> str:
+        """The ``STATUS=`` line ``systemctl status`` shows: robot, safety
+        state, what it is doing (the reported state, ``executing`` and the
+        commands while they run) and the buses.
+
+        Example::
+
+            "so101: disarmed, 1 bus up"
+            "so101: armed, idle, 1 bus up"
+            "so101: armed, executing move_to, 1 bus up"
+        """
         if self.runtime is None:
             return "starting"
         try:
             snap = self.runtime.state()
-            text = f"{self.runtime.robot.name}: {snap.state}"
+            parts = [snap.safety]
+            if snap.state != snap.safety:  # armed: what the robot is doing
+                doing = snap.state
+                if snap.executing:
+                    names = sorted({e.command for e in snap.executing})
+                    doing += " " + ", ".join(names[:3]) + (" …" if len(names) > 3 else "")
+                parts.append(doing)
+            text = f"{self.runtime.robot.name}: " + ", ".join(parts)
         except Exception:
             text = "running"
         if self.hardware is not None:
@@ -629,17 +650,36 @@ class Daemon:
         return text
 
     def _update_status(self) -> None:
-        if self.notifier is not None:
-            self.notifier.status(self.status_text())
+        text = self.status_text()
+        if self.notifier is not None and text != self._status_sent:
+            self._status_sent = text
+            self.notifier.status(text)
+
+    def _status_soon(self) -> None:
+        """Coalesce: a burst of command events sends one STATUS=, once the
+        burst's bookkeeping is done."""
+        if not self._status_pending:
+            self._status_pending = True
+            asyncio.get_running_loop().call_soon(self._status_now)
+
+    def _status_now(self) -> None:
+        self._status_pending = False
+        self._update_status()
 
     def _watch_status(self) -> None:
         assert self.runtime is not None
-        if self._status_sub is not None:
+        for sub in self._status_subs:
             with contextlib.suppress(Exception):
-                self._status_sub.close()
-        self._status_sub = self.runtime.pubsub.subscribe_callback(
-            ["state_machine"], lambda _msg: self._update_status()
-        )
+                sub.close()
+        from bbd.messages import CommandEvent
+
+        pubsub = self.runtime.pubsub
+        self._status_subs = [
+            pubsub.subscribe_callback(["state_machine"], lambda _msg: self._status_soon()),
+            # commands starting and ending turn `idle` into `executing` and back
+            pubsub.subscribe_callback(["command"], lambda _msg: self._status_soon(),
+                                      types=[CommandEvent]),
+        ]
 
     def _start_watchdog(self) -> None:
         notifier = self.notifier

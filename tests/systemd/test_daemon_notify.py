@@ -138,8 +138,9 @@ def test_ready_status_watchdog_reload_stopping_in_order(start: Any, abstract: bo
 
     with bbd.client() as c:
         c.run("arm")
-        # STATUS= follows the robot: armed reads as its operational state.
-        armed = bbd.notify.wait_for("STATUS=notifybot: idle", 5, after=ping, proc=bbd.proc)
+        # STATUS= follows the robot: the safety state, then what it is doing.
+        armed = bbd.notify.wait_for("STATUS=notifybot: armed, idle", 5, after=ping,
+                                    proc=bbd.proc)
         c.run("disarm")
         bbd.notify.wait_for("STATUS=notifybot: disarmed", 5, after=armed, proc=bbd.proc)
 
@@ -154,6 +155,32 @@ def test_ready_status_watchdog_reload_stopping_in_order(start: Any, abstract: bo
     assert stopping.index > reloading.index
     # NotifyAccess=main: every datagram came from the main process.
     assert {m.pid for m in bbd.notify.messages} == {bbd.proc.pid}
+
+
+def test_status_says_safety_what_runs_and_changes_with_the_robot(start: Any) -> None:
+    """STATUS= (what `systemctl status` shows) follows the robot: the safety
+    state, `executing` and the commands while they run, back to `idle`; and a
+    state that did not change is not sent again."""
+    bbd = start()
+    ready = bbd.ready()
+    assert ready.fields["STATUS"] == "notifybot: disarmed"
+    with bbd.client() as c:
+        c.run("arm")
+        armed = bbd.notify.wait_for("STATUS=notifybot: armed, idle", 5, after=ready,
+                                    proc=bbd.proc)
+        eid = c.execute("pause", {"seconds": 30})
+        busy = bbd.notify.wait_for("STATUS=notifybot: armed, executing pause", 5,
+                                   after=armed, proc=bbd.proc)
+        c.cancel(eid)
+        idle = bbd.notify.wait_for("STATUS=notifybot: armed, idle", 5, after=busy,
+                                   proc=bbd.proc)
+        c.run("disarm")
+        done = bbd.notify.wait_for("STATUS=notifybot: disarmed", 5, after=idle,
+                                   proc=bbd.proc)
+    statuses = [m.fields["STATUS"] for m in bbd.notify.messages[ready.index:done.index + 1]
+                if "STATUS" in m.fields and "READY" not in m.fields]
+    assert all(a != b for a, b in zip(statuses, statuses[1:])), statuses
+    assert bbd.stop() == 0
 
 
 def test_watchdog_pings_stop_while_the_event_loop_is_blocked(start: Any) -> None:
@@ -310,7 +337,8 @@ def test_sigterm_during_an_armed_move_ends_disarmed_within_the_stop_timeout(
     # The last state systemd heard is the robot's final state: disarmed.
     before = [m.fields["STATUS"] for m in bbd.notify.messages[:stopping.index]
               if "STATUS" in m.fields]
-    assert before[-1].startswith("so101: idle"), before  # armed when SIGTERM came
+    # armed and moving when SIGTERM came
+    assert before[-1] == "so101: armed, executing move_to, 1 bus up", before
     assert any(s.startswith("so101: disarming") for s in after), after
     assert after[-1].startswith("so101: disarmed"), (armed.raw, after)
 
@@ -327,7 +355,8 @@ def test_a_hung_bus_thread_is_a_handled_failure(start: Any, workdir: Path) -> No
     assert ready.fields["STATUS"] == "hangbot: disarmed, 1 bus up", ready.raw
     with bbd.client() as c:
         c.run("arm")
-        armed = bbd.notify.wait_for("STATUS=hangbot: idle, 1 bus up", 5, proc=bbd.proc)
+        armed = bbd.notify.wait_for("STATUS=hangbot: armed, idle, 1 bus up", 5,
+                                    proc=bbd.proc)
         trigger.touch()  # the next read() never returns
         # This driver has no emergency torque-off path, so the disarm of the
         # wedged bus cannot be confirmed: `error`, as DESIGN.md "Safety" says.
@@ -395,7 +424,7 @@ def test_a_refused_reload_still_ends_the_reloading_state(start: Any) -> None:
         bbd.proc.send_signal(signal.SIGHUP)
         reloading = bbd.notify.wait_for("RELOADING=1", 10, after=ready, proc=bbd.proc)
         back = bbd.notify.wait_for("READY=1", 10, after=reloading, proc=bbd.proc)
-        assert back.fields.get("STATUS", "").startswith("notifybot: idle"), back.raw
+        assert back.fields.get("STATUS", "").startswith("notifybot: armed, idle"), back.raw
         assert c.state().safety == "armed"  # nothing changed under the robot
     assert "reload refused" in bbd.logs()
     assert bbd.stop() == 0
