@@ -93,11 +93,12 @@ def _git_rev() -> str:
         return "?"
 
 
-def header(title: str, method: str) -> None:
-    """Print the benchmark's title, method and machine."""
+def header(title: str, method: str, loops: str) -> None:
+    """Print the benchmark's title, method, machine and event loop(s)."""
     print(f"# {title}")
     print(f"date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}")
     print(f"machine: {machine()}")
+    print(f"event loop: {loops}")
     print("method: " + method.strip().replace("\n", "\n        "))
     print()
 
@@ -580,6 +581,7 @@ async def _commands_load(path: str, clients: int, depth: int, warmup: float, win
     conns = [await RawClient.connect(path) for _ in range(clients)]
     counting = False
     rtts: list[float] = []
+    ok = [0]
     errors: dict[str, int] = {}
     stop = False
     clock = time.perf_counter_ns
@@ -596,6 +598,8 @@ async def _commands_load(path: str, clients: int, depth: int, warmup: float, win
             elif not m["result"]["ok"]:
                 key = "outcome_" + str(m["result"]["error"]["kind"])
                 errors[key] = errors.get(key, 0) + 1
+            elif counting:
+                ok[0] += 1
 
     tasks = [asyncio.ensure_future(slot(c)) for c in conns for _ in range(depth)]
     await asyncio.sleep(warmup)
@@ -610,7 +614,8 @@ async def _commands_load(path: str, clients: int, depth: int, warmup: float, win
     for c in conns:
         c.close()
     d = Dist.of(rtts)
-    return {"completed": len(rtts), "seconds": elapsed, "client_cpu_s": cpu,
+    # completed = every answer (refusals too); ok = succeeded outcomes
+    return {"completed": len(rtts), "ok": ok[0], "seconds": elapsed, "client_cpu_s": cpu,
             "errors": errors, "rtt_p50": d.p50, "rtt_p99": d.p99, "rtt_max": d.max}
 
 

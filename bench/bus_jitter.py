@@ -94,7 +94,7 @@ def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str,
                                   clients=16, depth=16, warmup=warmup, window=window)
             t_start, t_end = w.t_start, w.t_start + w.result["seconds"]
             cpu = w.daemon_cpu
-            load_rate = w.result["completed"] / w.result["seconds"]
+            load_rate = w.result["ok"] / w.result["seconds"]
         else:
             time.sleep(warmup)
             c0, t_start = proc_cpu_s(daemon.pid), time.monotonic()
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
     header("Bus loop jitter (6 x STS3215, Feetech)", __doc__.split("\n\n", 1)[1]
-           .rsplit("\n\n", 1)[0])
+           .rsplit("\n\n", 1)[0], f"{a.loop} (daemon and load clients)")
     if a.gc == "off":
         print("DIAGNOSTIC RUN: the daemon's garbage collector is disabled\n")
     results = [run_one(rate, loaded, warmup, window, a.loop, a.gc)

@@ -15,7 +15,8 @@ read back as off from every servo).
 
 Runs idle and with the RPC server under load (a client process keeping 16
 connections x 16 ``execute``+wait of a no-op in flight; the e-stop cancels
-them, and they are refused while disarming: that is expected).
+them, and they are refused while disarming: that is expected, so both the
+succeeded commands per second and all answers per second are shown).
 
 Goal: under 5 ms p99.
 
@@ -45,6 +46,7 @@ from benchlib import (
     is_torque_off,
     load_avg,
     request_frame,
+    run,
     table,
 )
 
@@ -95,11 +97,11 @@ async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
 
 
 def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
-             window: float = 30.0) -> dict[str, Any]:
+             window: float = 30.0, loop: str = "uvloop") -> dict[str, Any]:
     """`n` e-stops; loaded: as many of `n` as fit in the load's `window` seconds
     (under load one arm + e-stop cycle takes 0.1-0.3 s here)."""
     if not loaded:
-        res = asyncio.run(estops(rig, daemon.socket, n, rate))
+        res = run(estops(rig, daemon.socket, n, rate), loop)
         res["cmd_rate"] = 0.0
         return res
     done = threading.Event()
@@ -118,10 +120,11 @@ def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
     th.start()
     started.wait()
     time.sleep(1.5)  # the client process is up and loading the daemon
-    res = asyncio.run(estops(rig, daemon.socket, n, rate, until=done))
+    res = run(estops(rig, daemon.socket, n, rate, until=done), loop)
     th.join(60)
     w = box[0] if box else None
-    res["cmd_rate"] = w.result["completed"] / w.result["seconds"] if w else 0.0
+    res["cmd_rate"] = w.result["ok"] / w.result["seconds"] if w else 0.0
+    res["answers"] = w.result["completed"] / w.result["seconds"] if w else 0.0
     return res
 
 
@@ -138,16 +141,18 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     n, n_loaded, window = (60, 60, 6.0) if a.quick else (a.n, a.loaded_n, a.load_window)
     header("E-stop latency (safety.disarm -> torque-off frame)",
-           __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
+           __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0],
+           f"{a.loop} (daemon and the e-stop client); load clients uvloop")
     rows = []
     worst = 0.0
     with FeetechRig.start(rate_hz=a.rate) as rig, Daemon.start(rig.robot, loop=a.loop) as d:
         for loaded in (False, True):
-            r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window)
+            r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window, a.loop)
             w, ans = r["wire"], r["answer"]
             worst = max(worst, w.p99)
-            rows.append([f"{a.rate:g} Hz", f"loaded ({r['cmd_rate']:,.0f} cmd/s)" if loaded
-                         else "idle", w.n, f"{w.p50 / 1e3:.2f}", f"{w.p99 / 1e3:.2f}",
+            load = (f"loaded ({r['cmd_rate']:,.0f} ok cmd/s, {r['answers']:,.0f} answers/s)"
+                    if loaded else "idle")
+            rows.append([f"{a.rate:g} Hz", load, w.n, f"{w.p50 / 1e3:.2f}", f"{w.p99 / 1e3:.2f}",
                          f"{w.max / 1e3:.2f}", f"{ans.p50 / 1e3:.2f} / {ans.p99 / 1e3:.2f} / "
                          f"{ans.max / 1e3:.2f}", r["missing"], r["load"]])
     print(table(["bus", "RPC load", "n", "wire p50 ms", "wire p99 ms", "wire max ms",

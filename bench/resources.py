@@ -172,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     window, starts, runs = (3.0, 2, 8) if a.quick else (a.window, a.starts, a.runs)
     os.environ.pop("BBD_SOCKET", None)
-    header("Resources", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2])
+    header("Resources", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2],
+           "uvloop (the daemon's default, --loop auto)")
     print("## At rest\n")
     print(table(["daemon", "RSS MiB", "CPU (1 core = 100 %)", "loop / other threads",
                  "RSS < 40 MiB", "CPU < 1 %", "load"], rest_rows(window)))

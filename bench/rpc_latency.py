@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     n = 2000 if a.quick else a.n
     loops = loops_available() if a.loop == "both" else [a.loop]
     header("RPC latency vs the floor", __doc__.split("\n\n")[1] + "\n" +
-           __doc__.split("\n\n")[2])
+           __doc__.split("\n\n")[2], ", ".join(loops) + " (daemon, floor and client alike, "
+           "per row)")
     rows: list[list[Any]] = []
     verdicts: list[str] = []
     for loop in loops:

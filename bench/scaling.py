@@ -99,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     steps = [1, 10, 100] if a.quick else [1, 10, 100, 1000]
     window, warmup = (1.0, 0.5) if a.quick else (a.window, 1.0)
-    header("Scaling", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2])
+    header("Scaling", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2],
+           "uvloop (daemon and clients)")
     rows = commands_axis(steps, warmup, window, clients_axis=False)
     rows += commands_axis(steps, warmup, window, clients_axis=True)
     rows += subs_axis(steps, warmup, window)

@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     n_sustained = min(a.sustained, 2) if a.quick else a.sustained
     loops = ["uvloop", "asyncio"] if a.loop == "both" and not a.quick else \
         ["uvloop" if a.loop == "both" else a.loop]
-    header("Throughput", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2])
+    header("Throughput", __doc__.split("\n\n")[1] + "\n" + __doc__.split("\n\n")[2],
+           f"daemon: {', '.join(loops)} (per row); clients: uvloop")
 
     rows: list[list[Any]] = []
     verdicts: list[str] = []
