@@ -616,7 +616,13 @@ def cmd_bus(c: Ctx) -> int:
         return Exit.OK
     if ns.id is None:
         raise UsageError("bus ping BUS ID")
-    info = c.client.call("bus.ping", {"bus": ns.bus, "id": ns.id})
+    try:
+        info = c.client.call("bus.ping", {"bus": ns.bus, "id": ns.id})
+    except RpcError as e:
+        # drivers differ: Feetech answers null, Dynamixel a `missing` fault
+        if e.kind != "hardware" or e.data.get("fault") != "missing":
+            raise
+        info = None
     if info is None:
         # the bus worked, the servo did not answer: the operation failed
         if c.json:

@@ -212,7 +212,7 @@ def check_argument(spec: ArgumentSpec, value: Any) -> tuple[Any, str]:
             try:
                 value = parse_number(value)
             except ValueError as e:
-                return None, f"expected a number or a number with a unit: {e}"
+                return None, f"expected a number (float) or a number with a unit: {e}"
         ok = isinstance(value, int | float) and not isinstance(value, bool)
         if ok:
             value = float(value)

@@ -14,6 +14,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 import math
@@ -623,21 +624,26 @@ class _Builder:
     def argument(self, cmd: str, name: str, raw: Any) -> ArgumentSpec:
         path = f"commands.{cmd}.arguments.{name}"
         af = convert(_table(raw, path, self.file), ArgumentFile, path, self.file)
-        spec = ArgumentSpec(name=name, type=ArgType(af.type), required=af.required,
-                            default=af.default, doc=af.doc,
-                            choices=tuple(af.choices) if af.choices is not None else None)
+        bare = ArgumentSpec(name=name, type=ArgType(af.type), required=af.required,
+                            doc=af.doc)
         from bbd.command import check_argument
 
-        for i, choice in enumerate(spec.choices or ()):
-            reason = check_argument(spec, choice)[1]
+        # stored as a client's value would arrive: converted ("30 deg/s" -> SI)
+        choices: list[Any] = []
+        for i, choice in enumerate(af.choices or ()):
+            value, reason = check_argument(bare, choice)
             if reason:
                 raise self.err(f"{path}.choices[{i}]", reason)
+            choices.append(value)
+        spec = dataclasses.replace(bare, choices=tuple(choices)) \
+            if af.choices is not None else bare
         if af.default is not None:
             if af.required:
                 raise self.err(path + ".default", "a required argument cannot have a default")
-            reason = check_argument(spec, af.default)[1]
+            default, reason = check_argument(spec, af.default)
             if reason:
                 raise self.err(path + ".default", reason)
+            spec = dataclasses.replace(spec, default=default)
         return spec
 
     def command(self, name: str, raw: Any, states: Mapping[str, str],

@@ -101,11 +101,13 @@ CASES: list[tuple[str, str]] = [
     (BASE + '[states.error]\n', "states.error: 'error' is reserved (a safety state or the "
      "reported 'executing'); choose another name"),
     (BASE + TOLERANCE + 'default = "small"\n',
-     "commands.move_to.arguments.tolerance.default: expected a number (float), got str"),
+     "commands.move_to.arguments.tolerance.default: expected a number (float) or a number "
+     "with a unit: 'small' is not a number"),
     (BASE + TOLERANCE + 'required = true\ndefault = 0.1\n',
      "commands.move_to.arguments.tolerance.default: a required argument cannot have a default"),
     (BASE + TOLERANCE + 'choices = [0.01, "big"]\n',
-     "commands.move_to.arguments.tolerance.choices[1]: expected a number (float), got str"),
+     "commands.move_to.arguments.tolerance.choices[1]: expected a number (float) or a "
+     "number with a unit: 'big' is not a number"),
     (edit('bus = "b"', 'bus = "arm"'), "actuators.j.bus: unknown bus 'arm'; expected one of: b"),
     (edit('joint = "j"\nid', 'joint = "k"\nid'),
      "actuators.j.joint: unknown joint 'k'; expected one of: j"),
@@ -119,6 +121,12 @@ CASES: list[tuple[str, str]] = [
      "buses.b.baud: unknown key; expected one of: driver, port, baudrate, rate_hz, "
      "stall_ticks, stall_min_ms, retries, degraded_after, down_after, timeout_ms, address, "
      "frequency, osc_hz, bus_watchdog_ms"),
+    (edit('driver = "feetech"', 'driver = "feetch"'), "buses.b.driver: unknown driver "
+     "'feetch'; expected one of: feetech, dynamixel, pca9685, mujoco"),
+    (edit('port = "/dev/ttyUSB0"\n', 'port = "/dev/ttyUSB0"\nrate_hz = 0\n'),
+     "buses.b.rate_hz: expected a number greater than 0, got 0.0"),
+    (BASE + '[simulation]\nengine = "gazebo"\n',
+     "simulation.engine: unknown engine 'gazebo'; expected one of: mujoco"),
     (BASE + '[simulation]\nengine = "mujoco"\ntimestep = "2 ms"\n',
      "simulation.timestep: expected float, got str"),
     (edit('name = "r"', 'name = "r"\nurdf = "r.urdf"'),
@@ -138,6 +146,19 @@ DAEMON_CASES: list[tuple[str, str]] = [
     ('[access]\noperators = ["@"]', "access.operators[0]: expected a user name or @group"),
     ('result_ttl = "5 min"', "result_ttl: expected float, got str"),
 ]
+
+
+def test_a_bus_constructor_refusal_is_on_the_page_naming_the_key() -> None:
+    """Models are the driver's business: the load builds each bus (unopened)."""
+    from bbd.daemon import check_buses
+
+    robot = load_robot_text(edit("id = 1\n", 'id = 1\nmodel = "sts9999"\n'), file="r.toml")
+    with pytest.raises(ConfigError) as e:
+        check_buses(robot, "r.toml")
+    message = ("actuators.j.model: bus b: j: unknown Feetech model 'sts9999'; known: "
+               "sts3215, sts3250, sm8512bl, scs0009")
+    assert str(e.value) == f"r.toml: {message}"
+    assert f"r.toml: {message}\n" in PAGE
 
 
 def test_the_base_file_is_valid() -> None:
