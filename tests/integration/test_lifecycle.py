@@ -202,7 +202,7 @@ def test_status_follows_the_state(daemon_factory: Any) -> None:
     last = d.ready
     while True:  # STATUS= datagrams until the one naming the new state
         last = d.notify.wait_for("STATUS=", timeout=5, after=last)
-        if last.fields["STATUS"].startswith("itest: idle"):
+        if last.fields["STATUS"].startswith("itest: armed, idle"):
             break
 
 

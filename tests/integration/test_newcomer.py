@@ -58,9 +58,8 @@ def test_arm_when_armed_says_so_and_succeeds(d: Daemon) -> None:
     r = bbctl(d, "arm")
     assert (r.returncode, r.stdout.strip()) == (0, "already armed")
     assert json.loads(bbctl(d, "arm", "--json").stdout)["already"] is True
-    # a real refusal stays a refusal: disarm is not allowed while recording is... fine;
-    # `record` is only allowed armed, so disarmed it is refused with exit 3
     assert bbctl(d, "disarm").returncode == 0
+    # only "already there" is forgiven: other refusals stay refusals (exit 3)
     assert bbctl(d, "run", "record").returncode == 3
 
 
@@ -178,7 +177,7 @@ def test_check_config_refuses_what_startup_would(tmp_path: Path, old: str, new: 
     robot.write_text(text.replace(old, new, 1))
     r = bbd("--check-config", "--robot", str(robot))
     assert r.returncode == 1 and r.stdout == ""
-    assert r.stderr.strip() == f"bbd: invalid: {robot}: {key}" or key in r.stderr, r.stderr
+    assert r.stderr.startswith(f"bbd: invalid: {robot}: {key}"), r.stderr
     # and starting it fails the same way: one <3> line, no traceback
     start = bbd("--robot", str(robot), "--socket", str(tmp_path / "s.sock"))
     assert start.returncode == 1

@@ -179,7 +179,7 @@ def test_status_says_safety_what_runs_and_changes_with_the_robot(start: Any) -> 
                                    proc=bbd.proc)
     statuses = [m.fields["STATUS"] for m in bbd.notify.messages[ready.index:done.index + 1]
                 if "STATUS" in m.fields and "READY" not in m.fields]
-    assert all(a != b for a, b in zip(statuses, statuses[1:])), statuses
+    assert all(a != b for a, b in itertools.pairwise(statuses)), statuses
     assert bbd.stop() == 0
 
 
