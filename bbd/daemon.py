@@ -863,6 +863,8 @@ def check_config(opts: Options) -> int:
     """``bbd --check-config``: 0 and a summary, or 1 and the error."""
     try:
         loaded = load(opts)
+        if opts.sim:  # load() skipped it; a check checks the whole file
+            check_buses(loaded.robot, loaded.robot_file)
     except BbdError as e:
         print(f"bbd: invalid: {e.message}", file=sys.stderr)
         return EXIT_FAILED
@@ -924,7 +926,14 @@ def main(argv: list[str] | None = None) -> int:
         return export_files(opts)
     # the bus threads need the GIL often; FACTS.md "GIL starvation"
     sys.setswitchinterval(0.001)
-    return _run(lambda: Daemon(opts).run(), opts.loop)
+    try:
+        return _run(lambda: Daemon(opts).run(), opts.loop)
+    except Exception as e:
+        # the last net: whatever escaped (a failing shutdown after a failed
+        # start, say) is still one line for the user, the traceback at debug
+        log.error("bbd failed: %s: %s", type(e).__name__, e)
+        log.debug("bbd failed", exc_info=True)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":
