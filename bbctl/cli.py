@@ -633,7 +633,7 @@ def cmd_bus(c: Ctx) -> int:
     return Exit.OK
 
 
-_SERVO_COLUMNS = ("id", "model", "model_number", "firmware", "error")
+_SERVO_COLUMNS = ("id", "model", "model_name", "model_number", "firmware", "error")
 
 
 def _servo_table(servos: Any) -> str:
