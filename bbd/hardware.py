@@ -430,7 +430,8 @@ class Hardware:
         scan = getattr(bus, "scan", None)
         if scan is None:
             raise BbdError(ErrorKind.INVALID_PARAMS, f"the {bus.driver} driver cannot scan")
-        return await bus.call(scan, timeout=30.0)
+        # every absent id costs about one status timeout
+        return await bus.call(scan, timeout=30.0 + 254 * 2 * bus.config.timeout_ms / 1e3)
 
     async def _rpc_ping(self, params: Mapping[str, Any]) -> Any:
         bus = self._bus_param(params)
