@@ -270,7 +270,8 @@ class Daemon:
             t0 = time.monotonic()
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                     env=bench_env({**nl.env(), **extra_env}), cwd=d)
-        self = cls(proc, d, sock, nl, log_path, t0, own_dir=directory is None)
+        # the directory (robot copy, log, socket) goes with the daemon either way
+        self = cls(proc, d, sock, nl, log_path, t0, own_dir=True)
         try:
             self.ready = nl.wait_for("READY=1", timeout=timeout, proc=proc)
         except TimeoutError:

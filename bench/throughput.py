@@ -85,8 +85,6 @@ def sustained(windows: int, depth: int, window: float, log_level: str, gc: str =
     """16 clients on one daemon for several windows in a row: throughput, RSS
     and retained outcomes, with the default `result_ttl` (300 s) and with 1 s;
     and the daemon's garbage-collection pauses over each run."""
-    import shutil
-
     from benchlib import call_once, rss_mb
 
     rows: list[list[Any]] = []
@@ -108,11 +106,11 @@ def sustained(windows: int, depth: int, window: float, log_level: str, gc: str =
                              f"{rate / w.daemon_cpu:,.0f}" if w.daemon_cpu > 0 else "-",
                              f"{rss0:.0f}", f"{rss_mb(daemon.pid):.0f}",
                              st["runtime"]["retained_outcomes"], load_avg()])
-        for gen, dist in daemon.gc_pauses().items():
-            if dist.n:
-                gc_rows.append([name, gen, dist.n, f"{dist.mean * dist.n:.0f}",
-                                f"{dist.p50:.2f}", f"{dist.p99:.1f}", f"{dist.max:.1f}"])
-        shutil.rmtree(d, ignore_errors=True)
+            daemon.stop()  # the trace is written at exit
+            for gen, dist in daemon.gc_pauses().items():
+                if dist.n:
+                    gc_rows.append([name, gen, dist.n, f"{dist.mean * dist.n:.0f}",
+                                    f"{dist.p50:.2f}", f"{dist.p99:.1f}", f"{dist.max:.1f}"])
     return rows, gc_rows
 
 
