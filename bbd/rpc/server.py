@@ -21,6 +21,7 @@ Example::
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import errno
 import grp
@@ -169,6 +170,7 @@ class Connection(asyncio.Protocol):
         self.client = ""
         self._writable = asyncio.Event()
         self._writable.set()
+        self._pending: collections.deque[bytes] = collections.deque()
         self.closed = False
 
     # ---- asyncio.Protocol
@@ -200,10 +202,15 @@ class Connection(asyncio.Protocol):
             self.send_error(None, e)
             self.close()
             return
-        for body in frames:
-            if self.closed:
-                return
-            self.server._dispatch(self, body)
+        self._pending.extend(frames)
+        self._drain_pending()
+
+    def _drain_pending(self) -> None:
+        # One read can hold thousands of small requests: stop dispatching as
+        # soon as the peer stops reading its answers, and keep the rest (at
+        # most one read's worth) until it does.
+        while self._pending and self._writable.is_set() and not self.closed:
+            self.server._dispatch(self, self._pending.popleft())
 
     def eof_received(self) -> bool | None:
         # EOF on a Unix socket cannot be told from a peer that went away, and
@@ -212,6 +219,7 @@ class Connection(asyncio.Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.closed = True
+        self._pending.clear()
         if self.decoder.in_frame:
             log.debug("client pid %d left mid-frame (%d bytes)", self.pid, self.decoder.buffered)
         for task in list(self.tasks):
@@ -231,7 +239,9 @@ class Connection(asyncio.Protocol):
 
     def resume_writing(self) -> None:
         self._writable.set()
-        if self.transport is not None and not self.transport.is_closing():
+        self._drain_pending()
+        if self._writable.is_set() and self.transport is not None \
+                and not self.transport.is_closing():
             self.transport.resume_reading()
 
     # ---- sending
