@@ -867,6 +867,9 @@ class DaemonConfig(_Strict):
     socket_group: str = "bbd"
     robot: str | None = None
     result_ttl: float = 300.0
+    #: at most this many finished outcomes are kept (the oldest go first), so
+    #: memory stays bounded at any command rate
+    max_outcomes: int = 10_000
     max_frame: int = 1 << 20
     max_in_flight: int = 64
     subscriber_queue: int = 256
@@ -879,6 +882,7 @@ def load_daemon_config_text(text: str, file: str = "<string>") -> DaemonConfig:
     """Decode the daemon TOML text; `ConfigError` on any problem."""
     cfg = convert(_parse_toml(text, file), DaemonConfig, "", file)
     for key, value, low in (("result_ttl", cfg.result_ttl, 0.0),
+                            ("max_outcomes", cfg.max_outcomes, 1),
                             ("max_frame", cfg.max_frame, 16),
                             ("max_in_flight", cfg.max_in_flight, 1),
                             ("subscriber_queue", cfg.subscriber_queue, 1)):

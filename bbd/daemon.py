@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -339,6 +340,7 @@ class Daemon:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._status_subs: list[Any] = []
         self._status_pending = False
+        self._status_at = -1e9  # loop time of the last STATUS= update
         self._status_sent = ""  # the last STATUS= text, not repeated
         self.loop_lag = _LagMeter()
 
@@ -428,6 +430,9 @@ class Daemon:
 
         self._watch_status()
         self._status_sent = self.status_text()
+        # what start-up built lives as long as the daemon: keep it out of the
+        # cyclic GC's scans, whose full passes also pause the bus threads
+        gc.freeze()
         self.notifier.ready(self._status_sent)
         self.serving = True
         self._start_watchdog()
@@ -437,7 +442,8 @@ class Daemon:
         from bbd.runtime import Runtime
 
         assert self.loaded is not None
-        runtime = Runtime(robot, result_ttl=self.loaded.config.result_ttl)
+        runtime = Runtime(robot, result_ttl=self.loaded.config.result_ttl,
+                          max_outcomes=self.loaded.config.max_outcomes)
         await runtime.start()
         await self._build_params(runtime)
         return runtime
@@ -655,15 +661,28 @@ class Daemon:
             self._status_sent = text
             self.notifier.status(text)
 
-    def _status_soon(self) -> None:
-        """Coalesce: a burst of command events sends one STATUS=, once the
-        burst's bookkeeping is done."""
-        if not self._status_pending:
-            self._status_pending = True
-            asyncio.get_running_loop().call_soon(self._status_now)
+    #: at most one STATUS= per this many seconds: a robot running thousands of
+    #: commands a second must not send PID 1 thousands of datagrams
+    STATUS_MIN_INTERVAL = 0.2
 
-    def _status_now(self) -> None:
-        self._status_pending = False
+    def _status_soon(self, urgent: bool = False) -> None:
+        """Coalesce: a burst of events sends one STATUS= once the burst's
+        bookkeeping is done. Command churn goes out no more often than
+        STATUS_MIN_INTERVAL (the last change always goes out); a state change
+        (`urgent`) goes out at once: a disarm must show even if the daemon is
+        about to exit."""
+        loop = asyncio.get_running_loop()
+        if urgent:
+            loop.call_soon(self._status_now, False)
+        elif not self._status_pending:
+            self._status_pending = True
+            wait = self._status_at + self.STATUS_MIN_INTERVAL - loop.time()
+            loop.call_later(max(0.0, wait), self._status_now, True)
+
+    def _status_now(self, scheduled: bool) -> None:
+        if scheduled:
+            self._status_pending = False
+        self._status_at = asyncio.get_running_loop().time()
         self._update_status()
 
     def _watch_status(self) -> None:
@@ -675,7 +694,9 @@ class Daemon:
 
         pubsub = self.runtime.pubsub
         self._status_subs = [
-            pubsub.subscribe_callback(["state_machine"], lambda _msg: self._status_soon()),
+            # a state change goes out at once (a disarm must be visible even
+            # when the daemon is about to exit); command churn is rate-limited
+            pubsub.subscribe_callback(["state_machine"], lambda _msg: self._status_soon(True)),
             # commands starting and ending turn `idle` into `executing` and back
             pubsub.subscribe_callback(["command"], lambda _msg: self._status_soon(),
                                       types=[CommandEvent]),

@@ -26,6 +26,7 @@ import contextlib
 import functools
 import logging
 import math
+import shutil
 import tempfile
 import time
 from collections.abc import Awaitable, Callable, Mapping
@@ -124,6 +125,7 @@ class Hardware:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.on_change: Callable[[], None] | None = None  # e.g. the daemon's STATUS=
         self.emulators: list[Any] = []
+        self.emulator_dir: Path | None = None  # removed on stop
         self._first_reading: dict[str, asyncio.Event] = {}
 
     # ---- lifecycle -----------------------------------------------------------------------
@@ -181,6 +183,11 @@ class Hardware:
         for t in list(self._tasks):
             t.cancel()
         await asyncio.gather(*(asyncio.to_thread(s.bus.stop) for s in self.slots.values()))
+        for emulator in self.emulators:
+            with contextlib.suppress(Exception):
+                emulator.stop()
+        if self.emulator_dir is not None:
+            shutil.rmtree(self.emulator_dir, ignore_errors=True)
 
     # ---- actuation -----------------------------------------------------------------------
 
@@ -344,7 +351,10 @@ class Hardware:
         slots = list(self.slots.items())
         if not slots:
             return
-        interval = min(s.bus.period for _, s in slots) / 2
+        # a quarter of the tightest stall limit: detection stays within 125 % of
+        # the limit, and an idle 100 Hz robot does not wake the loop 200 times
+        # a second for it (bench/README.md: idle CPU)
+        interval = min(stall_limit(s.bus) for _, s in slots) / 4
         while True:
             await asyncio.sleep(max(interval, 0.001))
             now = time.monotonic()
@@ -539,6 +549,7 @@ async def build_hardware(
     """Buses for `robot`: simulated (`sim`), emulated (`emulate`) or real."""
     buses: dict[str, Bus] = {}
     keep: list[Any] = []
+    workdir: Path | None = None
     if sim is not None:
         sim_bus = await asyncio.to_thread(_sim_bus, robot, sim)
         if sim_bus is not None:
@@ -553,4 +564,5 @@ async def build_hardware(
                 buses[name] = bus_class(cfg.driver)(name, cfg, acts)
     hw = Hardware(runtime, robot, buses)
     hw.emulators = keep  # emulator threads live as long as the hardware
+    hw.emulator_dir = workdir
     return hw

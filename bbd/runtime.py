@@ -109,10 +109,12 @@ class Runtime:
     def __init__(self, robot: Robot, actuation: Actuation | None = None,
                  result_ttl: float = 300.0, *, pubsub: PubSub | None = None,
                  safety: Safety | None = None, cancel_grace: float = 1.0,
+                 max_outcomes: int = 10_000,
                  seen_ids: int = 10_000) -> None:
         self.robot = robot
         self.actuation = actuation
         self.result_ttl = result_ttl
+        self.max_outcomes = max_outcomes
         self.cancel_grace = cancel_grace
         self.pubsub = pubsub if pubsub is not None else PubSub()
         self.safety = safety if safety is not None else Safety(self.pubsub)
@@ -288,10 +290,19 @@ class Runtime:
         expiry = loop.call_later(self.result_ttl, self._expire, ex.id) \
             if self.result_ttl >= 0 else None
         self._done[ex.id] = _Record(outcome, expiry)
+        while len(self._done) > self.max_outcomes:  # oldest first: dicts keep order
+            oldest = next(iter(self._done))
+            rec = self._done[oldest]
+            if rec.expiry is not None:
+                rec.expiry.cancel()
+            self._expire(oldest)
         fut = self._waiters.pop(ex.id, None)
         if fut is not None and not fut.done():
             fut.set_result(outcome)
-        log.info("%s %s: %s", ex.command, ex.id, outcome.kind)
+        # at thousands of commands a second, a line each would cost a quarter of
+        # the daemon (bench/README.md): successes at debug, failures at info
+        log.log(logging.INFO if not outcome.ok else logging.DEBUG,
+                "%s %s: %s", ex.command, ex.id, outcome.kind)
 
     def _restore_state(self, ex: Execution) -> None:
         """A command that moved the robot to a state with `transition_state`

@@ -183,6 +183,33 @@ def test_status_says_safety_what_runs_and_changes_with_the_robot(start: Any) -> 
     assert bbd.stop() == 0
 
 
+def test_status_is_rate_limited_under_command_churn(start: Any) -> None:
+    """Hundreds of commands a second must not become hundreds of datagrams to
+    PID 1: STATUS= follows command churn at most every STATUS_MIN_INTERVAL,
+    and the last state always goes out."""
+    from bbd.daemon import Daemon
+
+    bbd = start()
+    ready = bbd.ready()
+    with bbd.client() as c:
+        c.run("arm")
+        armed = bbd.notify.wait_for("STATUS=notifybot: armed, idle", 5, after=ready,
+                                    proc=bbd.proc)
+        t0 = time.monotonic()
+        for _ in range(300):
+            c.run("pause", {"seconds": 0.0})
+        # the trailing update of the churn is due within one interval
+        time.sleep(2 * Daemon.STATUS_MIN_INTERVAL)
+        elapsed = time.monotonic() - t0
+        c.execute("pause", {"seconds": 30})  # the last change always goes out
+        bbd.notify.wait_for("STATUS=notifybot: armed, executing pause", 5, after=armed,
+                            proc=bbd.proc)
+    sent = [m for m in bbd.notify.messages[armed.index + 1:] if "STATUS" in m.fields]
+    allowed = elapsed / Daemon.STATUS_MIN_INTERVAL + 3
+    assert len(sent) <= allowed, (len(sent), elapsed)
+    assert bbd.stop() == 0
+
+
 def test_watchdog_pings_stop_while_the_event_loop_is_blocked(start: Any) -> None:
     bbd = start()
     ready = bbd.ready()
@@ -326,7 +353,10 @@ def test_sigterm_during_an_armed_move_ends_disarmed_within_the_stop_timeout(
         c.run("arm")
         moving = c.execute("move_to", {"positions": {"shoulder_pan": 1.5, "elbow_flex": -1.2}})
         assert c.yield_(moving) is None  # still on its way when SIGTERM lands
-        armed = bbd.notify.wait_for("STATUS=", 5, after=ready, proc=bbd.proc)
+        # command churn reaches STATUS= within Daemon.STATUS_MIN_INTERVAL
+        armed = bbd.notify.wait_for("STATUS=so101: armed, executing move_to, 1 bus up", 5,
+                                    after=ready, proc=bbd.proc)
+        assert c.yield_(moving) is None
         t0 = time.monotonic()
         assert bbd.stop() == 0, bbd.logs()  # within TimeoutStopSec, else stop() fails
     elapsed = time.monotonic() - t0

@@ -611,3 +611,21 @@ def test_a_crashing_validate_refuses_only_that_request(arun) -> None:  # type: i
             assert (await rt.wait(await rt.execute("n"))).ok
 
     arun(body)
+
+
+def test_outcomes_beyond_max_outcomes_are_forgotten_oldest_first(arun, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    """Memory stays bounded at any command rate: past `max_outcomes` the oldest
+    outcome goes, before its result_ttl, and reads as unknown."""
+    async def body() -> None:
+        async with started_runtime(robot, max_outcomes=3) as (rt, _):
+            ids = []
+            for _ in range(5):
+                ids.append(await rt.execute("noop"))
+                await rt.wait(ids[-1])
+            kept = [i for i in ids if rt._known(i) and rt.poll(i) is not None]
+            assert kept == ids[2:]
+            e = await refused(rt.wait(ids[0], timeout=1.0))
+            assert e.kind is ErrorKind.UNKNOWN_EXECUTION
+            assert rt.cancel(exec_id=ids[0]) == []  # seen before: not an error
+
+    arun(body)
