@@ -139,7 +139,8 @@ CASES: list[tuple[str, str]] = [
 
 DAEMON_CASES: list[tuple[str, str]] = [
     ('sockt = "/x"', "sockt: unknown key; expected one of: socket, socket_group, robot, "
-     "result_ttl, max_frame, max_in_flight, subscriber_queue, log_level, state_dir, access"),
+     "result_ttl, max_outcomes, max_frame, max_in_flight, subscriber_queue, log_level, "
+     "state_dir, access"),
     ('log_level = "verbose"', "log_level: invalid enum value 'verbose'; expected one of: "
      "debug, info, warning, error, critical"),
     ("max_frame = 8", "max_frame: expected at least 16, got 8"),
