@@ -154,6 +154,11 @@ class _Sub:
 # --------------------------------------------------------------------------- connection
 
 
+#: pending connections the kernel queues (capped by net.core.somaxconn): a
+#: burst of clients connecting at once must not get EAGAIN (bench: 128 did)
+LISTEN_BACKLOG = 1024
+
+
 class Connection(asyncio.Protocol):
     """One client. Created by the server for every accepted socket."""
 
@@ -382,7 +387,7 @@ class Server:
         sock.setblocking(False)
         loop = asyncio.get_running_loop()
         self._server = await loop.create_unix_server(
-            lambda: Connection(self), sock=sock, backlog=128
+            lambda: Connection(self), sock=sock, backlog=LISTEN_BACKLOG
         )
 
     @property
@@ -883,7 +888,7 @@ def bind_unix(path: str, group: str | None = "bbd", mode: int = 0o660) -> socket
                     os.chown(path, -1, gid)
                 except PermissionError:
                     log.warning("cannot give %s to group %r (not a member)", path, group)
-        sock.listen(128)
+        sock.listen(LISTEN_BACKLOG)
     except BaseException:
         sock.close()
         remove_socket(path)
