@@ -642,7 +642,9 @@ class Daemon:
         try:
             snap = self.runtime.state()
             parts = [snap.safety]
-            if snap.state != snap.safety:  # armed: what the robot is doing
+            if snap.safety == "armed" and snap.operational_state == "disarmed":
+                parts = ["arming"]  # torque is on, the arm command has not finished
+            elif snap.state != snap.safety:  # armed: what the robot is doing
                 doing = snap.state
                 if snap.executing:
                     names = sorted({e.command for e in snap.executing})

@@ -180,6 +180,8 @@ def test_status_says_safety_what_runs_and_changes_with_the_robot(start: Any) -> 
     statuses = [m.fields["STATUS"] for m in bbd.notify.messages[ready.index:done.index + 1]
                 if "STATUS" in m.fields and "READY" not in m.fields]
     assert all(a != b for a, b in itertools.pairwise(statuses)), statuses
+    # while the arm command runs, torque is on but the robot is not idle yet
+    assert not any(": armed, disarmed" in st for st in statuses), statuses
     assert bbd.stop() == 0
 
 
