@@ -299,11 +299,15 @@ def needs_hardware(robot: Robot, opts: Options) -> bool:
 
 def summary(loaded: Loaded) -> str:
     r = loaded.robot
+
+    def count(n: int, one: str, many: str) -> str:
+        return f"{n} {one if n == 1 else many}"
+
     parts = [
         f"robot {r.name} ({loaded.robot_file})",
-        f"{len(getattr(r, 'commands', {}) or {})} commands",
-        f"{len(getattr(r, 'buses', {}) or {})} buses",
-        f"{len(getattr(r, 'actuators', {}) or {})} actuators",
+        count(len(r.commands), "command", "commands"),
+        count(len(r.buses), "bus", "buses"),
+        count(len(r.actuators), "actuator", "actuators"),
     ]
     cfg = f"config {loaded.config_file}" if loaded.config_file else "default config"
     return f"{cfg}; " + ", ".join(parts)
