@@ -81,6 +81,9 @@ class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     osc_hz: float = 25_000_000.0  # calibrate per board
     # Dynamixel: the servo's own Bus Watchdog, in ms (0 = off), armed at arm time
     bus_watchdog_ms: int = 100
+    # run this bus in a child process (drivers.process.ProcessBus): its ticks no
+    # longer share the GIL with a busy event loop
+    isolate: bool = False
 
 
 class ActuatorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

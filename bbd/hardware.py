@@ -36,10 +36,11 @@ from typing import TYPE_CHECKING, Any
 
 from bbd.command import JointSample
 from bbd.config import BusConfig
-from bbd.errors import BbdError, BusFault, ErrorKind
+from bbd.errors import BbdError, BusFault, ConfigError, ErrorKind
 from bbd.messages import BusState, BusStatus, HardwareError, JointState
 from drivers import bus_class
 from drivers.base import Actuator, Bus, Sample
+from drivers.process import ProcessBus
 
 if TYPE_CHECKING:
     from bbd.robot import Robot
@@ -533,11 +534,15 @@ def _emulated_bus(name: str, cfg: BusConfig, actuators: list[Actuator], workdir:
     """A hardware bus whose port is an emulator (pty or smbus fake)."""
     from drivers.emulators import start_emulator
 
+    if cfg.isolate and cfg.driver == "pca9685":
+        # its emulator is an in-process fake the child could not reach
+        raise ConfigError("robot file", f"buses.{name}.isolate",
+                          "a pca9685 bus cannot run isolated under --emulate")
     port, bus_factory_kwargs, handle = start_emulator(name, cfg, actuators, workdir)
     keep.append(handle)
     import msgspec
 
-    cls = bus_class(cfg.driver)
+    cls = ProcessBus if cfg.isolate else bus_class(cfg.driver)
     # the emulator shares this process and its GIL: give replies more slack than a real bus
     cfg = msgspec.structs.replace(cfg, port=port, timeout_ms=max(cfg.timeout_ms, 20.0))
     return cls(name, cfg, actuators, **bus_factory_kwargs)
@@ -561,7 +566,8 @@ async def build_hardware(
             if workdir is not None:
                 buses[name] = _emulated_bus(name, cfg, acts, workdir, keep)
             else:
-                buses[name] = bus_class(cfg.driver)(name, cfg, acts)
+                buses[name] = (ProcessBus if cfg.isolate else bus_class(cfg.driver))(
+                    name, cfg, acts)
     hw = Hardware(runtime, robot, buses)
     hw.emulators = keep  # emulator threads live as long as the hardware
     hw.emulator_dir = workdir

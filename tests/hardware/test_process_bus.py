@@ -1,0 +1,214 @@
+"""An isolated bus (`isolate = true`: drivers.process.ProcessBus) with the real
+runtime and hardware layer, against the Feetech emulator on a real pty: the
+child process runs the real FeetechBus; the test sees every frame on the wire."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sys
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bbd.config import load_robot_text
+from bbd.errors import BbdError, ConfigError
+from bbd.hardware import Hardware, build_hardware
+from bbd.messages import BusState, BusStatus, HardwareError
+from bbd.runtime import Runtime
+from drivers.emulation import PtyLink
+from drivers.feetech.bus import ESTOP_PACKET, ServoInfo
+from drivers.feetech.codec import Instruction, Packet
+from drivers.feetech.emulator import FeetechChain
+from drivers.feetech.table import Reg
+from drivers.process import ProcessBus
+
+ROBOT = """
+name = "isolated"
+initial_state = "idle"
+[categories.motion]
+concurrency_limit = 1
+[commands.arm]
+handler = "bbd.commands:Arm"
+allowed_states = ["disarmed"]
+[commands.disarm]
+handler = "bbd.commands:Disarm"
+allowed_states = ["idle"]
+cancel = ["*"]
+[links.base]
+[links.l1]
+[links.l2]
+[joints.j1]
+type = "revolute"
+parent = "base"
+child = "l1"
+limit = {{ lower = "-90 deg", upper = "90 deg", velocity = 3.0 }}
+[joints.j2]
+type = "revolute"
+parent = "l1"
+child = "l2"
+limit = {{ lower = -1.0, upper = 1.0 }}
+[buses.arm]
+driver = "{driver}"
+port = "{port}"
+rate_hz = 100
+timeout_ms = 25
+isolate = true
+[actuators.j1]
+bus = "arm"
+joint = "j1"
+id = 1
+[actuators.j2]
+bus = "arm"
+joint = "j2"
+id = 2
+"""
+
+TORQUE = Reg.TORQUE_ENABLE.reg.address
+
+
+def robot_text(port: str, driver: str = "feetech") -> str:
+    return ROBOT.format(port=port, driver=driver)
+
+
+def is_torque(on: bool) -> Callable[[Packet], bool]:
+    # the bus's torque change: a sync write of 1 byte at Torque Enable, every id
+    return lambda p: (p.code == Instruction.SYNC_WRITE and p.params[:2] == bytes([TORQUE, 1])
+                      and p.params[3:4] == bytes([int(on)]))
+
+
+async def until(pred: Callable[[], object], timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.01)
+
+
+@asynccontextmanager
+async def isolated(tmp_path: Path) -> AsyncIterator[tuple[Runtime, Hardware, PtyLink]]:
+    chain = FeetechChain({1: "sts3215", 2: "sts3215"}, positions={1: 2300, 2: 1800})
+    with PtyLink(chain, link=tmp_path / "tty") as link:
+        robot = load_robot_text(robot_text(link.path))
+        runtime = Runtime(robot)
+        hw = await build_hardware(runtime, robot)
+        hw.BACKOFF_MAX = 0.2
+        runtime.actuation = hw
+        await runtime.start()
+        await hw.start(ready_timeout=30.0)  # a spawned child imports the driver first
+        try:
+            yield runtime, hw, link
+        finally:
+            await runtime.shutdown()
+            await hw.stop()
+
+
+async def run(runtime: Runtime, command: str, args: dict[str, Any] | None = None) -> Any:
+    return await runtime.wait(await runtime.execute(command, args or {}), timeout=10.0)
+
+
+def test_isolated_bus_arms_moves_scans_and_survives_a_killed_child(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with isolated(tmp_path) as (runtime, hw, link):
+            bus = hw.slots["arm"].bus
+            assert isinstance(bus, ProcessBus) and bus.driver == "feetech"
+            pid = bus._proc.pid
+            assert pid != os.getpid()
+            await until(lambda: "j1" in hw.joint_states())
+            chain = link.chain
+            assert isinstance(chain, FeetechChain)
+
+            # arm: goals := present positions are on the wire before torque on
+            link.frames.clear()
+            assert (await run(runtime, "arm")).ok
+            seen = [f.packet for f in link.frames]
+            on = next(i for i, p in enumerate(seen) if is_torque(True)(p))
+            goals_first = [p for p in seen[:on] if p.code == Instruction.SYNC_WRITE
+                           and p.params[0] != TORQUE]
+            assert goals_first
+            assert chain.get(1, Reg.GOAL_POSITION) == 2300
+            assert chain.get(1, Reg.TORQUE_ENABLE) == 1 and bus.torque_on
+
+            # move: a goal set in the parent moves the servo, the reading comes back
+            hw.set_positions({"j1": 0.3})
+            await until(lambda: abs(hw.joint_states()["j1"].position - 0.3) < 0.02)
+            assert bus.goals()["j1"] == pytest.approx(0.3)
+            await until(lambda: bus.stats.summary()["ticks"] > 0)  # pushed by the child
+
+            assert (await run(runtime, "disarm")).ok
+            assert chain.get(1, Reg.TORQUE_ENABLE) == 0 and not bus.torque_on
+
+            # scan and ping through the RPC methods, run in the child
+            methods = hw.rpc_methods()
+            found = await methods["bus.scan"][0]({"bus": "arm"})
+            assert [s.id for s in found] == [1, 2]
+            assert isinstance(found[0], ServoInfo)
+            info = await methods["bus.ping"][0]({"bus": "arm", "id": 2})
+            assert info.id == 2 and info.model == "sts3215"
+            assert await methods["bus.ping"][0]({"bus": "arm", "id": 9}) is None
+
+            # the child killed while armed: a hardware error, torque off through
+            # the parent's emergency path, and the bus back in a new child
+            errors = runtime.pubsub.subscribe(["safety", "error"])
+            statuses = runtime.pubsub.subscribe(["bus", "arm"], types=[BusStatus])
+            assert (await run(runtime, "arm")).ok
+            link.frames.clear()
+            os.kill(pid, signal.SIGKILL)
+            msg = await asyncio.wait_for(errors.get(), 10.0)
+            assert isinstance(msg.payload, HardwareError)
+            assert msg.payload.kind == "dead_process" and msg.payload.bus == "arm"
+            assert "signal 9" in msg.payload.message
+            frame = await asyncio.to_thread(
+                link.wait_frame, lambda p: p.encode() == ESTOP_PACKET, 5.0)
+            assert frame is not None
+            await until(lambda: runtime.state().safety == "disarmed")
+            assert chain.get(1, Reg.TORQUE_ENABLE) == 0
+            while True:
+                st = await asyncio.wait_for(statuses.get(), 30.0)
+                if st.payload.state is BusState.UP and st.payload.reason == "handshake done":
+                    break
+            assert bus._proc.pid != pid and bus.alive()
+            assert hw.slots["arm"].restarts == 1 and hw.healthy()
+            assert runtime.state().safety == "disarmed"
+            assert (await run(runtime, "arm")).ok  # and it works again
+            assert chain.get(2, Reg.TORQUE_ENABLE) == 1
+            assert (await run(runtime, "disarm")).ok
+
+    asyncio.run(main())
+
+
+def test_call_forwards_only_the_named_operations(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with isolated(tmp_path) as (_, hw, _link):
+            bus = hw.slots["arm"].bus
+            assert isinstance(bus, ProcessBus)
+            with pytest.raises(BbdError, match="forwards only"):
+                await bus.call(lambda: 42)
+            with pytest.raises(BbdError, match="only inside"):
+                bus.scan()
+
+    asyncio.run(main())
+
+
+def test_pca9685_cannot_run_isolated_under_emulate() -> None:
+    text = robot_text("/dev/i2c-1", driver="pca9685").replace(
+        'timeout_ms = 25', 'timeout_ms = 25\naddress = 64')
+
+    async def main() -> None:
+        robot = load_robot_text(text)
+        with pytest.raises(ConfigError, match="isolate"):
+            await build_hardware(Runtime(robot), robot, emulate=True)
+
+    asyncio.run(main())
+
+
+@pytest.fixture(autouse=True)
+def _switch_interval() -> Any:
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    yield
+    sys.setswitchinterval(old)
