@@ -120,7 +120,7 @@ CASES: list[tuple[str, str]] = [
     (edit('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nbaud = 115200'),
      "buses.b.baud: unknown key; expected one of: driver, port, baudrate, rate_hz, "
      "stall_ticks, stall_min_ms, retries, degraded_after, down_after, timeout_ms, address, "
-     "frequency, osc_hz, bus_watchdog_ms"),
+     "frequency, osc_hz, bus_watchdog_ms, isolate"),
     (edit('driver = "feetech"', 'driver = "feetch"'), "buses.b.driver: unknown driver "
      "'feetch'; expected one of: feetech, dynamixel, pca9685, mujoco"),
     (edit('port = "/dev/ttyUSB0"\n', 'port = "/dev/ttyUSB0"\nrate_hz = 0\n'),
