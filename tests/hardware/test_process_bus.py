@@ -5,6 +5,7 @@ child process runs the real FeetechBus; the test sees every frame on the wire.""
 from __future__ import annotations
 
 import asyncio
+import importlib
 import os
 import signal
 import sys
@@ -40,6 +41,11 @@ allowed_states = ["disarmed"]
 handler = "bbd.commands:Disarm"
 allowed_states = ["idle"]
 cancel = ["*"]
+[commands.move_to]
+handler = "bbd.commands:MoveTo"
+category = "motion"
+allowed_states = ["idle"]
+cancel = ["motion"]
 [links.base]
 [links.l1]
 [links.l2]
@@ -204,6 +210,45 @@ def test_pca9685_cannot_run_isolated_under_emulate() -> None:
             await build_hardware(Runtime(robot), robot, emulate=True)
 
     asyncio.run(main())
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_daemon_with_an_isolated_bus_arms_moves_and_estops(tmp_path: Path) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "integration"))
+    start_daemon = importlib.import_module("bbd_itest").start_daemon  # the daemon helpers
+
+    chain = FeetechChain({1: "sts3215", 2: "sts3215"}, positions={1: 2300, 2: 1800})
+    with PtyLink(chain, link=tmp_path / "tty") as link:
+        robot = tmp_path / "robot.toml"
+        robot.write_text(robot_text(link.path))
+        d = start_daemon(robot=robot, timeout=60.0)
+        try:
+            assert children_of(d.proc.pid), "the bus runs in a child of the daemon"
+            with d.client() as c:
+                assert c.execute_wait("arm", timeout=10.0).ok
+                assert chain.get(1, Reg.TORQUE_ENABLE) == 1
+                assert c.execute_wait("move_to", {"positions": {"j1": 0.3}}, timeout=10.0).ok
+                assert abs(c.joints()["j1"].position - 0.3) < 0.03
+                link.frames.clear()
+                assert c.estop("test") == "disarmed"
+                assert link.wait_frame(lambda p: p.encode() == ESTOP_PACKET, 5.0) is not None
+                assert chain.get(1, Reg.TORQUE_ENABLE) == 0
+                assert chain.get(2, Reg.TORQUE_ENABLE) == 0
+            assert d.stop() == 0
+            assert not children_of(d.proc.pid)
+        finally:
+            d.close()
 
 
 @pytest.fixture(autouse=True)
