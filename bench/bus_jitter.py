@@ -41,6 +41,7 @@ import math
 import statistics
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from benchlib import (
@@ -81,10 +82,17 @@ def wire_lateness(times: list[float], rate: float) -> tuple[Dist, int, float]:
     return Dist.of(late), missed, achieved
 
 
+def isolate(robot: Path) -> Path:
+    """The robot file with its bus in a child process (``isolate = true``)."""
+    robot.write_text(robot.read_text().replace("[buses.arm]\n", "[buses.arm]\nisolate = true\n"))
+    return robot
+
+
 def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str,
-            gc: str = "on") -> dict[str, Any]:
+            gc: str = "on", isolated: bool = False) -> dict[str, Any]:
     with FeetechRig.start(rate_hz=rate) as rig, \
-            Daemon.start(rig.robot, loop=loop, gc=gc) as daemon:
+            Daemon.start(isolate(rig.robot) if isolated else rig.robot, loop=loop,
+                         gc=gc) as daemon:
         out = call_once(daemon.socket, "execute", {"command": "arm", "wait": True})
         if not out["ok"]:
             raise RuntimeError(f"arm failed: {out}")
@@ -165,13 +173,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gc", choices=["on", "off"], default="on",
                     help="diagnostic: 'off' disables the daemon's cyclic GC (through a "
                     "sitecustomize) to separate GC pauses from GIL contention")
+    ap.add_argument("--isolate", action="store_true",
+                    help="the bus in a child process (isolate = true)")
     a = ap.parse_args(argv)
     window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
     header("Bus loop jitter (6 x STS3215, Feetech)", __doc__.split("\n\n", 1)[1]
-           .rsplit("\n\n", 1)[0], f"{a.loop} (daemon and load clients)")
+           .rsplit("\n\n", 1)[0], f"{a.loop} (daemon and load clients)"
+           + ("; bus isolated in a child process" if a.isolate else ""))
     if a.gc == "off":
         print("DIAGNOSTIC RUN: the daemon's garbage collector is disabled\n")
-    results = [run_one(rate, loaded, warmup, window, a.loop, a.gc)
+    results = [run_one(rate, loaded, warmup, window, a.loop, a.gc, a.isolate)
                for rate in a.rates for loaded in (False, True)]
     rows = []
     for r in results:

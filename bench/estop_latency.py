@@ -33,6 +33,7 @@ import random
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from benchlib import (
@@ -128,6 +129,12 @@ def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
     return res
 
 
+def isolate(robot: Path) -> Path:
+    """The robot file with its bus in a child process (``isolate = true``)."""
+    robot.write_text(robot.read_text().replace("[buses.arm]\n", "[buses.arm]\nisolate = true\n"))
+    return robot
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("-n", type=int, default=300, help="repetitions idle")
@@ -138,14 +145,18 @@ def main(argv: list[str] | None = None) -> int:
                     "6 s of load")
     ap.add_argument("--rate", type=float, default=100.0, help="bus rate_hz")
     ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
+    ap.add_argument("--isolate", action="store_true",
+                    help="the bus in a child process (isolate = true)")
     a = ap.parse_args(argv)
     n, n_loaded, window = (60, 60, 6.0) if a.quick else (a.n, a.loaded_n, a.load_window)
     header("E-stop latency (safety.disarm -> torque-off frame)",
            __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0],
-           f"{a.loop} (daemon and the e-stop client); load clients uvloop")
+           f"{a.loop} (daemon and the e-stop client); load clients uvloop"
+           + ("; bus isolated in a child process" if a.isolate else ""))
     rows = []
     worst = 0.0
-    with FeetechRig.start(rate_hz=a.rate) as rig, Daemon.start(rig.robot, loop=a.loop) as d:
+    with FeetechRig.start(rate_hz=a.rate) as rig, \
+            Daemon.start(isolate(rig.robot) if a.isolate else rig.robot, loop=a.loop) as d:
         for loaded in (False, True):
             r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window, a.loop)
             w, ans = r["wire"], r["answer"]
