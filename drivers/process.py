@@ -68,6 +68,10 @@ T = TypeVar("T")
 
 #: how often the child pushes its stats summary (the parent's `stats` is this stale)
 STATS_INTERVAL = 0.25
+#: how often the child's beat thread copies the heartbeat between readings (s)
+BEAT_COPY_S = 0.02
+#: the child's bound on a forwarded ping or apply_param; the parent's timeout is the real one
+OP_TIMEOUT = 30.0
 
 
 class Op(enum.Enum):
@@ -145,6 +149,7 @@ class ProcessBus(Bus):
         #: the parent's emergency path: never started, so it never owns the port;
         #: built here so a bad config fails at build time, not in the child
         self._estop_bus = self._cls(name, config, actuators)
+        self._has_emergency = self._cls.emergency_stop is not Bus.emergency_stop
         self.stats: BusStats = _RemoteStats()
         self._proc: Any = None  # multiprocessing's SpawnProcess
         self._conn: Connection | None = None
@@ -156,6 +161,7 @@ class ProcessBus(Bus):
         self._stopping = False
         self._capturing = False
         self._captured: tuple[Op, tuple[Any, ...]] | None = None
+        self._fault_sent = False  # on_fault is called once per start
 
     # ---- hooks: never run in the parent --------------------------------------------------
 
@@ -189,6 +195,7 @@ class ProcessBus(Bus):
         self.torque_on = False
         self.state = BusState.STARTING
         self._stopping = False
+        self._fault_sent = False
         self._goals_queued = False
         self.last_beat = time.monotonic()  # the child beats once its bus runs
         self._out = queue.SimpleQueue()
@@ -259,8 +266,15 @@ class ProcessBus(Bus):
             self._goals_dirty = False
 
     async def disarm(self, timeout: float = 1.0) -> bool:
-        """Torque off through the child; through the parent's emergency path
-        when the child does not confirm in time."""
+        """Torque off now through the parent's emergency path (when armed and
+        the driver has one), then through the child, which confirms it; only
+        the emergency path when the child does not confirm in time.
+
+        The parent's path first: it skips the hop through the pipe and the
+        child's loop, so an e-stop is as quick as in-process."""
+        if self.torque_on and self._has_emergency:
+            await self.emergency_disarm(min(timeout, 0.2))
+            self.torque_on = True  # not confirmed until the child reads it back
         try:
             if await self._request(Op.DISARM, (timeout,), timeout):
                 self.torque_on = False
@@ -297,6 +311,10 @@ class ProcessBus(Bus):
         fut: ThreadFuture[Any] = ThreadFuture()
         self._pending[req_id] = fut
         self._out.put((req_id, op, args))
+        if not self.alive():  # the link ended between the check and the put
+            with contextlib.suppress(InvalidStateError):
+                fut.set_exception(BusFault(self.name, "bus process is not running",
+                                           fault="down"))
         try:
             return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
         finally:
@@ -338,9 +356,9 @@ class ProcessBus(Bus):
                     else f"exit code {code}"
                 self.fault = BusFault(self.name, f"bus process died ({how})",
                                       fault="dead_process")
-            if self.fault is not None and not self._stopping:
+            if self.fault is not None and not self._stopping and not self._fault_sent:
                 self._set_state(BusState.DOWN, self.fault.message)
-                self._to_loop(self._on_fault, self.fault)
+                self._die(self.fault)
             gone = self.fault or BusFault(self.name, "bus process stopped", fault="down")
             with contextlib.suppress(InvalidStateError):
                 self._ready.set_exception(gone.fresh())
@@ -394,9 +412,12 @@ class ProcessBus(Bus):
                     self._ready.set_exception(err)
         elif kind is Msg.FAULT:
             err = _error_from(msg[1], self.name)
-            self.fault = err if isinstance(err, BusFault) else BusFault(
-                self.name, str(err), fault="exception")
-            self._die(self.fault)
+            self._die(err if isinstance(err, BusFault) else BusFault(
+                self.name, str(err), fault="exception"))
+
+    def _die(self, fault: BusFault) -> None:
+        self._fault_sent = True
+        super()._die(fault)
 
     def _hand_off_remote(self, samples: dict[str, Sample], ts: float) -> None:
         with self._lock:
@@ -468,13 +489,18 @@ async def _serve(conn: Connection, bus: Bus, beat: Any) -> None:
 
     stop_beat = threading.Event()
 
+    def on_state(samples: dict[str, Sample], ts: float, estimated: bool) -> None:
+        beat.value = bus.last_beat  # every tick, while the bus hands readings over
+        send((Msg.STATE, samples, ts))
+
     def copy_beat() -> None:
-        # a thread, not the loop: a long scan beats the bus's heartbeat
-        # without handing readings to the loop
-        while not stop_beat.wait(min(bus.period / 2, 0.01)):
+        # also from a slow thread: a long scan beats the bus's heartbeat without
+        # handing readings over. Slow, because every wake-up takes the GIL from
+        # the bus thread (at a period / 2 it cost a 500 Hz bus its idle jitter).
+        while not stop_beat.wait(BEAT_COPY_S):
             beat.value = bus.last_beat
 
-    bus.start(loop, on_state=lambda s, ts, est: send((Msg.STATE, s, ts)), on_fault=on_fault,
+    bus.start(loop, on_state=on_state, on_fault=on_fault,
               on_status=lambda st, why: send((Msg.STATUS, st.value, why)))
     threading.Thread(target=copy_beat, name="beat", daemon=True).start()
     loop.add_reader(conn.fileno(), on_readable)
@@ -509,8 +535,7 @@ async def _run_op(bus: Bus, op: Op, args: tuple[Any, ...]) -> Any:
         return None
     if op is Op.APPLY_PARAM:
         actuator, register, value = args
-        return await bus.call(lambda: bus.apply_param(actuator, register, value),
-                              _op_timeout(bus))
+        return await bus.call(lambda: bus.apply_param(actuator, register, value), OP_TIMEOUT)
     method = getattr(bus, op.value, None)
     if method is None:
         raise BbdError(ErrorKind.INVALID_PARAMS, f"the {bus.driver} driver cannot {op.value}")
@@ -519,9 +544,4 @@ async def _run_op(bus: Bus, op: Op, args: tuple[Any, ...]) -> Any:
         timeout = 30.0 + 254 * 2 * bus.config.timeout_ms / 1e3
         return await bus.call(method if ids is None else lambda: method(ids), timeout)
     servo = args[0]
-    return await bus.call(lambda: method(servo), _op_timeout(bus))
-
-
-def _op_timeout(bus: Bus) -> float:
-    # the parent's own timeout bounds the wait; this only keeps a lost op from lingering
-    return 30.0
+    return await bus.call(lambda: method(servo), OP_TIMEOUT)

@@ -77,6 +77,9 @@ id = 2
 
 TORQUE = Reg.TORQUE_ENABLE.reg.address
 
+# the daemon helpers of the integration tests (bbd_itest)
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "integration"))
+
 
 def robot_text(port: str, driver: str = "feetech") -> str:
     return ROBOT.format(port=port, driver=driver)
@@ -187,6 +190,38 @@ def test_isolated_bus_arms_moves_scans_and_survives_a_killed_child(tmp_path: Pat
     asyncio.run(main())
 
 
+def test_a_fault_in_the_child_reaches_the_parent_once_with_its_facts(tmp_path: Path) -> None:
+    from bbd.hardware import resolve_actuators
+    from drivers.feetech.codec import StatusError
+
+    async def main() -> None:
+        chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+        with PtyLink(chain, link=tmp_path / "tty") as link:
+            robot = load_robot_text(robot_text(link.path))
+            bus = ProcessBus("arm", robot.buses["arm"], resolve_actuators(robot, "arm"))
+            faults: list[Any] = []
+            bus.start(asyncio.get_running_loop(), on_state=lambda *a: None,
+                      on_fault=faults.append)
+            try:
+                await asyncio.wait_for(bus.ready, 30.0)
+                await bus.arm()
+                chain.faults.error_bits[2] = StatusError.OVERLOAD
+                await until(lambda: faults and not bus.alive())
+                await asyncio.sleep(0.05)  # a second delivery would be queued by now
+                assert len(faults) == 1
+                f = faults[0]
+                assert (f.bus, f.device, f.fault) == ("arm", 2, "overload")
+                assert bus.state is BusState.DOWN
+                # the child is gone; the parent's emergency path still turns torque off
+                chain.faults.error_bits.clear()
+                assert await bus.emergency_disarm() is True
+                await until(lambda: chain.get(1, Reg.TORQUE_ENABLE) == 0)
+            finally:
+                await asyncio.to_thread(bus.stop)
+
+    asyncio.run(main())
+
+
 def test_call_forwards_only_the_named_operations(tmp_path: Path) -> None:
     async def main() -> None:
         async with isolated(tmp_path) as (_, hw, _link):
@@ -213,20 +248,21 @@ def test_pca9685_cannot_run_isolated_under_emulate() -> None:
 
 
 def children_of(pid: int) -> list[int]:
+    """The bus children of `pid` (not multiprocessing's resource tracker)."""
     out = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            bus_child = ppid == pid and b"spawn_main" in (stat.parent / "cmdline").read_bytes()
+        except OSError:  # gone meanwhile
             continue
-        if int(fields[1]) == pid:
+        if bus_child:
             out.append(int(stat.parent.name))
     return out
 
 
 def test_daemon_with_an_isolated_bus_arms_moves_and_estops(tmp_path: Path) -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "integration"))
-    start_daemon = importlib.import_module("bbd_itest").start_daemon  # the daemon helpers
+    start_daemon = importlib.import_module("bbd_itest").start_daemon
 
     chain = FeetechChain({1: "sts3215", 2: "sts3215"}, positions={1: 2300, 2: 1800})
     with PtyLink(chain, link=tmp_path / "tty") as link:
@@ -247,6 +283,30 @@ def test_daemon_with_an_isolated_bus_arms_moves_and_estops(tmp_path: Path) -> No
                 assert chain.get(2, Reg.TORQUE_ENABLE) == 0
             assert d.stop() == 0
             assert not children_of(d.proc.pid)
+        finally:
+            d.close()
+
+
+def test_a_killed_daemon_leaves_its_bus_child_to_disarm_and_exit(tmp_path: Path) -> None:
+    start_daemon = importlib.import_module("bbd_itest").start_daemon
+
+    chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+    with PtyLink(chain, link=tmp_path / "tty") as link:
+        robot = tmp_path / "robot.toml"
+        robot.write_text(robot_text(link.path))
+        d = start_daemon(robot=robot, timeout=60.0)
+        try:
+            (child,) = children_of(d.proc.pid)
+            with d.client() as c:
+                assert c.execute_wait("arm", timeout=10.0).ok
+            assert chain.get(1, Reg.TORQUE_ENABLE) == 1
+            d.proc.kill()
+            d.proc.wait()
+            deadline = time.monotonic() + 10.0
+            while Path(f"/proc/{child}").exists() or chain.get(1, Reg.TORQUE_ENABLE):
+                assert time.monotonic() < deadline, "the bus child did not disarm and exit"
+                time.sleep(0.01)
+            assert chain.get(2, Reg.TORQUE_ENABLE) == 0
         finally:
             d.close()
 
