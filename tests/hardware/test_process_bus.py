@@ -224,9 +224,16 @@ def test_a_fault_in_the_child_reaches_the_parent_once_with_its_facts(tmp_path: P
 
 def test_call_forwards_only_the_named_operations(tmp_path: Path) -> None:
     async def main() -> None:
-        async with isolated(tmp_path) as (_, hw, _link):
+        async with isolated(tmp_path) as (_, hw, link):
             bus = hw.slots["arm"].bus
             assert isinstance(bus, ProcessBus)
+            # a bound parameter is written by the child's bus, and its refusal comes back
+            await bus.call(lambda: bus.apply_param("j1", "p_gain", 24))
+            assert isinstance(link.chain, FeetechChain)
+            assert link.chain.get(1, Reg.P_GAIN) == 24
+            with pytest.raises(BbdError, match="outside") as e:
+                await bus.call(lambda: bus.apply_param("j1", "p_gain", 999))
+            assert e.value.kind_name == "invalid_argument" and e.value.data["max"] == 254
             with pytest.raises(BbdError, match="forwards only"):
                 await bus.call(lambda: 42)
             with pytest.raises(BbdError, match="only inside"):
