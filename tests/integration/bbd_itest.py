@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from bbd.testing.notify import NotifyListener, NotifyMessage
+from bbd.testing.wire import RawConn, run_as  # noqa: F401 - the suites' tests import them here
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
@@ -156,88 +157,3 @@ result_ttl = 60
 """
 
 
-class RawConn:
-    """A bare socket speaking frames, for what the client library never sends."""
-
-    def __init__(self, path: str) -> None:
-        import socket as _socket
-
-        from bbd.rpc.framing import FrameDecoder
-
-        self.sock = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
-        self.sock.settimeout(10.0)
-        self.sock.connect(path)
-        self.dec = FrameDecoder(1 << 26)
-        self.frames: list[bytes] = []
-
-    def send_bytes(self, data: bytes) -> None:
-        self.sock.sendall(data)
-
-    def send(self, obj: Any) -> None:
-        from bbd.rpc import schema
-        from bbd.rpc.framing import encode_frame
-
-        self.send_bytes(encode_frame(schema.encode(obj)))
-
-    def request(self, rid: int, method: str, params: dict[str, Any] | None = None) -> None:
-        self.send({"id": rid, "method": method, "params": params or {}})
-
-    def recv(self, timeout: float = 10.0) -> Any:
-        """The next frame, decoded; raises EOFError when the daemon closed."""
-        from bbd.rpc import schema
-
-        self.sock.settimeout(timeout)
-        while not self.frames:
-            data = self.sock.recv(1 << 16)
-            if not data:
-                raise EOFError("closed by the daemon")
-            self.frames.extend(self.dec.feed(data))
-        return schema.ANY_DECODER.decode(self.frames.pop(0))
-
-    def response(self, rid: int, timeout: float = 10.0) -> Any:
-        """The response to `rid`, skipping events."""
-        while True:
-            msg = self.recv(timeout)
-            if msg.get("id") == rid and "event" not in msg:
-                return msg
-
-    def call(self, rid: int, method: str, params: dict[str, Any] | None = None) -> Any:
-        self.request(rid, method, params)
-        return self.response(rid)
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-def run_as(uid: int, gid: int, fn: Any) -> Any:
-    """Run `fn()` in a forked child that dropped to `uid`/`gid`; its JSON-able
-    result, or raises with the child's exception text. (A forked child, not a
-    new interpreter: /root, where Python lives here, is not readable by nobody.)"""
-    import json
-
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child
-        try:
-            os.close(r)
-            os.setgroups([])
-            os.setgid(gid)
-            os.setuid(uid)
-            data = json.dumps({"ok": fn()})
-        except BaseException as e:
-            data = json.dumps({"exc": f"{type(e).__name__}: {e}"})
-        os.write(w, data.encode())
-        os._exit(0)
-    os.close(w)
-    chunks = []
-    while True:
-        chunk = os.read(r, 65536)
-        if not chunk:
-            break
-        chunks.append(chunk)
-    os.close(r)
-    os.waitpid(pid, 0)
-    out = json.loads(b"".join(chunks) or b'{"exc": "child died"}')
-    if "exc" in out:
-        raise AssertionError(f"child as uid {uid}: {out['exc']}")
-    return out["ok"]

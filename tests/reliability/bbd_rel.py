@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,9 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from bbctl.sync import SyncClient
-from bbd.rpc import schema
-from bbd.rpc.framing import FrameDecoder, encode_frame
 from bbd.testing.notify import NotifyListener, NotifyMessage
+from bbd.testing.wire import RawConn, run_as  # noqa: F401 - the suites' tests import them here
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
@@ -191,55 +189,6 @@ def until(cond: Callable[[], Any], timeout: float = 10.0, what: str = "condition
         time.sleep(every)
 
 
-class RawConn:
-    """A bare socket speaking frames, for what the client library never sends.
-
-    Example::
-
-        raw = RawConn(d.socket)
-        raw.call(1, "ping")          # {"id": 1, "result": {}}
-    """
-
-    def __init__(self, path: str, timeout: float = 10.0) -> None:
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(timeout)
-        self.sock.connect(path)
-        self.dec = FrameDecoder(1 << 26)
-        self.frames: list[bytes] = []
-
-    def send_bytes(self, data: bytes) -> None:
-        self.sock.sendall(data)
-
-    def send(self, obj: Any) -> None:
-        self.send_bytes(encode_frame(schema.encode(obj)))
-
-    def request(self, rid: int, method: str, params: dict[str, Any] | None = None) -> None:
-        self.send({"id": rid, "method": method, "params": params or {}})
-
-    def recv(self, timeout: float = 10.0) -> Any:
-        """The next frame, decoded; EOFError when the daemon closed."""
-        self.sock.settimeout(timeout)
-        while not self.frames:
-            data = self.sock.recv(1 << 16)
-            if not data:
-                raise EOFError("closed by the daemon")
-            self.frames.extend(self.dec.feed(data))
-        return schema.ANY_DECODER.decode(self.frames.pop(0))
-
-    def response(self, rid: int, timeout: float = 10.0) -> Any:
-        while True:
-            msg = self.recv(timeout)
-            if msg.get("id") == rid and "event" not in msg:
-                return msg
-
-    def call(self, rid: int, method: str, params: dict[str, Any] | None = None) -> Any:
-        self.request(rid, method, params)
-        return self.response(rid)
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 def rpc_stats(c: SyncClient) -> dict[str, Any]:
     stats: dict[str, Any] = c.stats()
     return stats
@@ -260,38 +209,6 @@ def clean(c: SyncClient) -> None:
         c.disarm("test cleanup")
     until(lambda: c.state().safety == "disarmed" and not c.state().executing, 10,
           "disarmed with nothing running")
-
-
-def run_as(uid: int, gid: int, fn: Callable[[], Any]) -> Any:
-    """Run `fn()` in a forked child that dropped to `uid`/`gid` (a real
-    non-root peer for SO_PEERCRED); its JSON-able result, or AssertionError
-    with the child's exception. A fork, not a new interpreter: nobody cannot
-    read /root, where this Python lives."""
-    import json
-
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child
-        try:
-            os.close(r)
-            os.setgroups([])
-            os.setgid(gid)
-            os.setuid(uid)
-            data = json.dumps({"ok": fn()})
-        except BaseException as e:
-            data = json.dumps({"exc": f"{type(e).__name__}: {e}"})
-        os.write(w, data.encode())
-        os._exit(0)
-    os.close(w)
-    chunks = []
-    while chunk := os.read(r, 65536):
-        chunks.append(chunk)
-    os.close(r)
-    os.waitpid(pid, 0)
-    out = json.loads(b"".join(chunks) or b'{"exc": "child died"}')
-    if "exc" in out:
-        raise AssertionError(f"child as uid {uid}: {out['exc']}")
-    return out["ok"]
 
 
 def iter_lines(path: Path) -> Iterator[str]:
