@@ -48,7 +48,6 @@ import contextlib
 import logging
 import math
 import os
-import queue
 import select
 import termios
 import threading
@@ -192,19 +191,6 @@ class ErrorKeepingSyncRead(GroupSyncRead):  # type: ignore[misc]
         return int(result)
 
 
-class _WakingQueue(queue.SimpleQueue[Any]):
-    """The bus's operation queue, which also wakes the thread from its
-    between-tick sleep: a disarm must not wait for the next tick."""
-
-    def __init__(self, wake: threading.Event) -> None:
-        super().__init__()
-        self._wake = wake
-
-    def put(self, item: Any, block: bool = True, timeout: float | None = None) -> None:
-        super().put(item, block, timeout)
-        self._wake.set()
-
-
 def _signed(data: Sequence[int], offset: int, size: int) -> int:
     return int.from_bytes(bytes(data[offset:offset + size]), "little", signed=True)
 
@@ -238,8 +224,6 @@ class DynamixelBus(Bus):
         self._hw_poll_index = 0
         self._last_sync_read = time.monotonic()
         self._watchdog_s = 0.0  # the servos' Bus Watchdog window while armed
-        self._wake = threading.Event()
-        self._ops = _WakingQueue(self._wake)
         for a in self.actuators:
             if a.config.model:
                 try:
@@ -515,16 +499,6 @@ class DynamixelBus(Bus):
                     self._clear_watchdog_one(a.id)
             if failed:
                 raise failed[0]
-
-    def pace(self, deadline: float) -> float:
-        """Sleep to the next tick, but wake for a queued operation (`call`):
-        the tick after it then runs early, which costs nothing."""
-        now = time.monotonic()
-        if deadline > now:
-            self._wake.wait(deadline - now)
-            self._wake.clear()
-            now = time.monotonic()
-        return now
 
     def prepare_emergency(self) -> None:
         with self._estop_lock:
