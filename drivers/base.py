@@ -379,6 +379,27 @@ class Bus(abc.ABC):
                         "using the emergency path", self.name, e)
         return await self.emergency_disarm(timeout)
 
+    def cut_torque(self) -> None:
+        """Any thread, now: stop writing goals and send the emergency torque-off
+        (`emergency_stop`) from the calling thread. What the e-stop socket's
+        thread calls, so an e-stop needs neither the event loop nor the bus
+        thread. Not a confirmed disarm: the loop's disarm follows and confirms.
+        Raises what `emergency_stop` raises (NotImplementedError: no path).
+
+        Example::
+
+            bus.cut_torque()                  # torque-off frame is on the wire
+            await bus.disarm()                # confirmed through the bus thread
+        """
+        with self._lock:
+            was_on, self.torque_on = self.torque_on, False
+            self._goals_dirty = False
+        try:
+            self.emergency_stop()
+        except BaseException:
+            self.torque_on = was_on  # not cut: it may still be energized
+            raise
+
     async def emergency_disarm(self, timeout: float = 1.0) -> bool:
         """Torque off through `emergency_stop` on a fresh thread."""
         fut: ThreadFuture[None] = ThreadFuture()
