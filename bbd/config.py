@@ -52,6 +52,9 @@ from bbd.units import QUANTITY, UNITS, Dimension
 
 T = TypeVar("T")
 
+#: the highest SCHED_FIFO priority Linux has (sched_get_priority_max)
+REALTIME_PRIORITY_MAX = 99
+
 
 class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """``[buses.<name>]``: one serial port, one I2C device or one simulation.
@@ -84,6 +87,9 @@ class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # run this bus in a child process (drivers.process.ProcessBus): its ticks no
     # longer share the GIL with a busy event loop
     isolate: bool = False
+    # SCHED_FIFO priority (1-99) for the bus thread (and, isolated, the child's
+    # loop thread); 0 = the ordinary scheduler (drivers.base.apply_realtime)
+    realtime_priority: int = 0
 
 
 class ActuatorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -423,6 +429,9 @@ class _Builder:
         for key in ("retries", "stall_ticks", "degraded_after"):
             if getattr(bus, key) < 0:
                 raise self.err(f"{path}.{key}", f"expected at least 0, got {getattr(bus, key)}")
+        if not 0 <= bus.realtime_priority <= REALTIME_PRIORITY_MAX:
+            raise self.err(path + ".realtime_priority", f"expected 0 (off) or a SCHED_FIFO "
+                           f"priority 1..{REALTIME_PRIORITY_MAX}, got {bus.realtime_priority}")
 
     def q(self, value: Any, dim: Dimension, path: str) -> float:
         return parse_quantity(value, dim, path, self.file)

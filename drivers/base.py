@@ -37,6 +37,7 @@ import collections
 import contextlib
 import functools
 import logging
+import os
 import queue
 import threading
 import time
@@ -105,6 +106,8 @@ class BusStats:
     tick_cpu_us: collections.deque[float] = field(
         default_factory=lambda: collections.deque(maxlen=2048)
     )
+    #: the bus thread's scheduling as read back (`sched_policy`): "other", "fifo 10"
+    sched: str = "other"
 
     def summary(self) -> dict[str, Any]:
         def pct(values: Sequence[float], p: float) -> float:
@@ -127,6 +130,7 @@ class BusStats:
                 "max": max(late, default=0.0),
             },
             "tick_cpu_us": {"p50": pct(cpu, 0.5), "p99": pct(cpu, 0.99)},
+            "sched": self.sched,
         }
 
 
@@ -444,6 +448,7 @@ class Bus(abc.ABC):
                 self._loop.call_soon_threadsafe(fn, *args)
 
     def _run(self) -> None:
+        self.stats.sched = apply_realtime(self.name, self.config.realtime_priority)
         try:
             try:
                 self.open()
@@ -572,3 +577,61 @@ class Bus(abc.ABC):
             self._handoff_pending = False
         if self._on_state is not None:
             self._on_state(samples, ts, self.estimated)
+
+
+# ---- real-time scheduling: `realtime_priority` in [buses.<name>] -----------------------
+
+_rt_refused: set[str] = set()  # buses whose refusal was logged (once per process)
+
+
+def sched_policy() -> str:
+    """The calling thread's scheduling policy, as stats show it.
+
+    Example::
+
+        sched_policy()          # "other", or "fifo 10" on a real-time bus thread
+    """
+    if not hasattr(os, "sched_getscheduler"):
+        return "other"
+    # pid 0 is the calling thread on Linux; the reset-on-fork flag is ORed in
+    policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    names = {getattr(os, f"SCHED_{n.upper()}", -1): n for n in ("other", "batch", "idle",
+                                                               "fifo", "rr")}
+    name = names.get(policy, str(policy))
+    if name in ("fifo", "rr"):
+        return f"{name} {os.sched_getparam(0).sched_priority}"
+    return name
+
+
+def apply_realtime(bus: str, priority: int,
+                   setscheduler: Callable[[int, int, Any], None] | None = None) -> str:
+    """Put the calling thread under SCHED_FIFO at `priority` (0: leave it as
+    it is) and return what it got (`sched_policy`). A refusal (EPERM: no
+    CAP_SYS_NICE and RLIMIT_RTPRIO below `priority`, or a seccomp filter) is
+    one warning saying what is needed; the bus runs on at normal priority.
+    `setscheduler` replaces os.sched_setscheduler (tests inject a refusal).
+
+    Example::
+
+        self.stats.sched = apply_realtime(self.name, self.config.realtime_priority)
+    """
+    set_ = setscheduler or getattr(os, "sched_setscheduler", None)
+    if priority <= 0 or set_ is None:
+        return sched_policy()
+    try:
+        # reset-on-fork: nothing this thread spawns inherits the priority (and
+        # systemd's CPUSchedulingResetOnFork= has set the flag already: an
+        # unprivileged thread may not clear it)
+        set_(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except OSError as e:
+        if bus not in _rt_refused:
+            _rt_refused.add(bus)
+            import resource  # Linux only, like the rest of this branch
+
+            soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+            log.warning("bus %s: SCHED_FIFO priority %d refused (%s); running at normal "
+                        "priority. Needed: RLIMIT_RTPRIO >= %d (now %s; LimitRTPRIO= in "
+                        "bbd.service) or CAP_SYS_NICE, and no RestrictRealtime=yes",
+                        bus, priority, e.strerror or e, priority,
+                        "unlimited" if soft == resource.RLIM_INFINITY else soft)
+    return sched_policy()

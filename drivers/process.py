@@ -43,6 +43,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import gc
 import itertools
 import logging
 import multiprocessing
@@ -60,7 +61,16 @@ from bbd.config import BusConfig
 from bbd.errors import BbdError, BusFault, ErrorKind
 from bbd.messages import BusState
 from drivers import bus_class
-from drivers.base import Actuator, Bus, BusStats, FaultSink, Sample, StateSink, StatusSink
+from drivers.base import (
+    Actuator,
+    Bus,
+    BusStats,
+    FaultSink,
+    Sample,
+    StateSink,
+    StatusSink,
+    apply_realtime,
+)
 
 log = logging.getLogger("bbd.bus.process")
 
@@ -439,6 +449,11 @@ def child_main(conn: Connection, driver: str, name: str, config: BusConfig,
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING,
                         format=f"bbd bus {name} (child): %(name)s: %(message)s")
+    # realtime_priority: this thread (the child's loop, which hands every tick's
+    # reading over) as well as the bus thread (Bus._run): a loop thread at
+    # normal priority preempted while it holds the GIL would stall the bus
+    # thread behind it. Reset-on-fork: threads started later do not inherit it.
+    apply_realtime(name, config.realtime_priority)
     asyncio.run(_serve(conn, bus_class(driver)(name, config, actuators), beat))
 
 
@@ -506,6 +521,9 @@ async def _serve(conn: Connection, bus: Bus, beat: Any) -> None:
     loop.add_reader(conn.fileno(), on_readable)
     try:
         await bus.ready
+        # what exists now (modules, the driver, its tables) lives as long as the
+        # child: out of the collector's sight, a full collection has less to walk
+        gc.freeze()
         send((Msg.READY, None))
     except Exception as e:
         send((Msg.READY, _error_data(e)))
