@@ -5,6 +5,8 @@
   always fires in the same order. Use `run(coro)` like `asyncio.run`.
 - `FakeActuation`: an `Actuation` whose joints move toward their goals at a
   fixed speed on the loop's clock, with safety hooks that can fail on demand.
+- `DaemonProcess` (`bbd.testing.daemon`): the real `bbd` process on a socket
+  of its own, ready through a real sd_notify listener, never left running.
 
 Example::
 
@@ -29,6 +31,7 @@ from bbd.pubsub import Message, Subscription
 from bbd.robot import Robot
 from bbd.runtime import Runtime
 from bbd.safety import Safety
+from bbd.testing.daemon import DaemonProcess, DaemonProcessError
 
 T = TypeVar("T")
 
@@ -273,5 +276,5 @@ async def settle(turns: int = 10) -> None:
         await asyncio.sleep(0)
 
 
-__all__ = ["FakeActuation", "FakeTimeLoop", "drain", "new_loop", "run", "settle",
-           "started_runtime"]
+__all__ = ["DaemonProcess", "DaemonProcessError", "FakeActuation", "FakeTimeLoop", "drain",
+           "new_loop", "run", "settle", "started_runtime"]

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from bbd.testing import daemon
 from bbd.testing.notify import NotifyListener
 
 REPO = Path(__file__).resolve().parents[2]
@@ -23,8 +23,5 @@ def listener(request: pytest.FixtureRequest) -> Iterator[NotifyListener]:
 @pytest.fixture
 def child_env() -> dict[str, str]:
     """Environment for a `python -c` child that imports this checkout of bbd."""
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("NOTIFY_", "WATCHDOG_", "LISTEN_"))}
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return env
+    return daemon.child_env([REPO])
 

@@ -18,12 +18,12 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from bbd.testing.daemon import DaemonProcess
 from bbd.testing.notify import NotifyListener, NotifyMessage
 
 HERE = Path(__file__).resolve().parent
@@ -39,25 +39,29 @@ if fd != 3:
     os.dup2(fd, 3)
     os.close(fd)
 os.environ.update(LISTEN_PID=str(os.getpid()), LISTEN_FDS="1", LISTEN_FDNAMES="bbd")
-os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
+os.execv(sys.argv[2], sys.argv[2:])  # the daemon's own command line
 """
 
 
-@dataclass
 class Bbd:
-    proc: subprocess.Popen[bytes]
-    notify: NotifyListener
-    socket: str
-    log: Path
+    """A `DaemonProcess` (bbd.testing.daemon) as these tests read it: `ready()`
+    waits for READY=1, `stop()` must end within TimeoutStopSec."""
+
+    def __init__(self, process: DaemonProcess) -> None:
+        self.process = process
+        assert process.proc is not None and process.notify is not None
+        self.proc: subprocess.Popen[bytes] = process.proc
+        self.notify: NotifyListener = process.notify
+        self.socket = process.socket
+        self.log = process.log_path
 
     def logs(self) -> str:
-        return self.log.read_text(errors="replace")
+        return self.process.logs()
 
     def ready(self, timeout: float = 30.0) -> NotifyMessage:
-        try:
-            return self.notify.wait_for("READY=1", timeout, proc=self.proc)
-        except TimeoutError as e:
-            raise AssertionError(f"{e}\nlog:\n{self.logs()}") from None
+        msg = self.process.wait_ready(timeout)
+        assert msg is not None
+        return msg
 
     def client(self) -> Any:
         from bbctl.sync import SyncClient
@@ -65,11 +69,8 @@ class Bbd:
         return SyncClient(self.socket)
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
-        self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"no exit within TimeoutStopSec; log:\n{self.logs()}") from None
+        """`sig` and the exit code; fails (after a SIGKILL) past TimeoutStopSec."""
+        return self.process.stop(sig, STOP_TIMEOUT)
 
 
 @pytest.fixture
@@ -81,43 +82,33 @@ def workdir() -> Iterator[Path]:
 
 @pytest.fixture
 def start(workdir: Path) -> Iterator[Any]:
-    started: list[Bbd] = []
+    started: list[DaemonProcess] = []
 
     def factory(*args: str, abstract: bool = False, loop: str = "asyncio",
                 watchdog_usec: int | None = WATCHDOG_USEC, watchdog_pid: int | None = None,
                 robot: Path = ROBOT, activated: socket.socket | None = None,
                 extra_env: dict[str, str] | None = None,
                 entry: tuple[str, ...] = ("-m", "bbd")) -> Bbd:
-        nl = NotifyListener(abstract=abstract) if abstract else \
-            NotifyListener(workdir / f"notify{len(started)}.sock")
-        sock = str(workdir / "bbd.sock")
-        env = {k: v for k, v in os.environ.items()
-               if not k.startswith(("NOTIFY_", "WATCHDOG_", "LISTEN_", "BBD_"))}
-        env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO)])
-        env.update(nl.env(watchdog_usec=watchdog_usec, watchdog_pid=watchdog_pid))
-        env.update(extra_env or {})
-        cmd = [*entry, "--robot", str(robot), "--socket", sock, "--loop", loop,
-               "--log-level", "debug", *args]
-        log = workdir / f"bbd{len(started)}.log"
-        with open(log, "wb") as out:
-            if activated is None:
-                proc = subprocess.Popen([sys.executable, *cmd], env=env, stdout=out,
-                                        stderr=subprocess.STDOUT, cwd=workdir)
-            else:
-                fd = activated.fileno()
-                proc = subprocess.Popen([sys.executable, "-c", LAUNCH_ACTIVATED, str(fd), *cmd],
-                                        env=env, stdout=out, stderr=subprocess.STDOUT,
-                                        cwd=workdir, pass_fds=(fd,))
-        b = Bbd(proc, nl, sock, log)
-        started.append(b)
-        return b
+        n = len(started)
+        nl = NotifyListener(abstract=True) if abstract else \
+            NotifyListener(workdir / f"notify{n}.sock")
+        # socket activation: a launcher moves the passed socket to fd 3 and execs
+        wrapper = () if activated is None else \
+            (sys.executable, "-c", LAUNCH_ACTIVATED, str(activated.fileno()))
+        process = DaemonProcess(
+            robot, args=args, loop=loop, log_level="debug", socket=workdir / "bbd.sock",
+            directory=workdir, remove_dir=False, notify=nl, watchdog_usec=watchdog_usec,
+            watchdog_pid=watchdog_pid, env=extra_env, pythonpath=[HERE, REPO], entry=entry,
+            wrapper=wrapper, pass_fds=() if activated is None else (activated.fileno(),),
+            log_name=f"bbd{n}.log")
+        started.append(process)
+        return Bbd(process.start())
 
     yield factory
-    for b in started:
-        if b.proc.poll() is None:
-            b.proc.kill()
-            b.proc.wait()
-        b.notify.close()
+    for p in started:
+        p.close(grace=0)
+        assert p.notify is not None
+        p.notify.close()
 
 
 @pytest.mark.parametrize(("abstract", "loop"), [(False, "asyncio"), (True, "uvloop")])
