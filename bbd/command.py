@@ -120,7 +120,10 @@ class Err:
 Result = Ok | Err
 
 
-class ErrorInfo(msgspec.Struct, frozen=True, kw_only=True):
+# gc=False (here and on Outcome): thousands are retained for result_ttl, and
+# what they hold was checked to be msgpack-encodable, which a reference cycle
+# is not, so the cyclic GC need not scan them
+class ErrorInfo(msgspec.Struct, frozen=True, kw_only=True, gc=False):
     """The ``error`` map of a failed Outcome."""
 
     kind: str
@@ -128,7 +131,7 @@ class ErrorInfo(msgspec.Struct, frozen=True, kw_only=True):
     data: dict[str, Any] = {}
 
 
-class Outcome(msgspec.Struct, frozen=True, kw_only=True):
+class Outcome(msgspec.Struct, frozen=True, kw_only=True, gc=False):
     """How an execution ended; the same object for every awaiter.
 
     Example::
@@ -360,7 +363,8 @@ class Context:
     """
 
     def __init__(self, execution: Execution, host: Host) -> None:
-        self._execution = execution
+        # None once the handler's task is done: no reference cycle left for the GC
+        self._execution: Execution | None = execution
         self._host = host
         self.execution_id = execution.id
         self.command = execution.spec.name
@@ -376,10 +380,16 @@ class Context:
         """Latest joint positions/velocities/efforts (SI)."""
         return self._host.joints()
 
-    def _check_active(self) -> None:
-        if not self.active:
+    def _check_active(self) -> Execution:
+        ex = self._execution
+        if not self.active or ex is None:
             raise BbdError(ErrorKind.CANCELLED, f"execution {self.execution_id} has ended",
                            id=self.execution_id)
+        return ex
+
+    def _release(self) -> None:
+        self.active = False
+        self._execution = None
 
     def publish(self, path: Sequence[str] | str, payload: Any) -> int:
         self._check_active()
@@ -389,19 +399,16 @@ class Context:
         """Messages at `path` and below. For a `Command` they arrive at
         `handle_info`; for a plain handler the returned Subscription is
         iterated. Closed when the execution ends."""
-        self._check_active()
-        return self._execution._subscribe(path, types)
+        return self._check_active()._subscribe(path, types)
 
     def send_after(self, seconds: float, message: Any) -> asyncio.TimerHandle:
         """Deliver `message` to `handle_info` after `seconds` (loop time)."""
-        self._check_active()
-        return self._execution._send_after(seconds, message)
+        return self._check_active()._send_after(seconds, message)
 
     async def transition_state(self, state: str) -> None:
         """Move the operational state now (must be a robot state, not
         ``disarmed``; only while armed). Publishes a Transition."""
-        self._check_active()
-        await self._host._transition_from(self._execution, state)
+        await self._host._transition_from(self._check_active(), state)
 
     async def set_positions(self, targets: Mapping[str, float],
                             velocity: float | None = None) -> dict[str, float]:
@@ -692,6 +699,15 @@ class Execution:
         self._finish(self._stop_outcome(abandoned=grace))
 
     def _on_done(self, task: asyncio.Task[Any]) -> None:
+        try:
+            self._task_done(task)
+        finally:
+            # the handler can run no more: break execution <-> context (and the
+            # task) so refcounting frees them, not a GC pass that holds the GIL
+            self.ctx._release()
+            self.task = None
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
         if self.finished:
             # an abandoned task finally ended: only the log cares
             if not task.cancelled() and task.exception() is not None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import math
 import secrets
 import time
 from collections.abc import Mapping
@@ -88,14 +89,8 @@ class CommandInfo(msgspec.Struct, frozen=True, kw_only=True):
     arguments: dict[str, ArgumentInfo]
 
 
-class _Record:
-    """A finished execution kept for `result_ttl`."""
-
-    __slots__ = ("expiry", "outcome")
-
-    def __init__(self, outcome: Outcome, expiry: asyncio.TimerHandle | None) -> None:
-        self.outcome = outcome
-        self.expiry = expiry
+#: how late an outcome may expire, at most (one sweep timer serves many outcomes)
+SWEEP_SLACK = 0.25
 
 
 class Runtime:
@@ -123,7 +118,13 @@ class Runtime:
         self.operational_state = DISARMED
         self._running: dict[str, Execution] = {}
         self._by_category: dict[str, dict[str, Execution]] = {c: {} for c in robot.categories}
-        self._done: dict[str, _Record] = {}
+        # Finished outcomes, and (loop deadline, id) in finishing order, which is
+        # expiry order too (one result_ttl). No timer or record per outcome: at
+        # thousands a second those were most of what the cyclic GC scanned, and
+        # its full passes hold the GIL from the bus and e-stop threads.
+        self._done: dict[str, Outcome] = {}
+        self._expiry: collections.deque[tuple[float, str]] = collections.deque()
+        self._sweep: asyncio.TimerHandle | None = None
         self._waiters: dict[str, asyncio.Future[Outcome]] = {}
         self._expired: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._seen_limit = seen_ids
@@ -166,9 +167,9 @@ class Runtime:
         self.safety.remove_listener(self._on_safety)
         if self._sensor_sub is not None:
             self._sensor_sub.close()
-        for rec in self._done.values():
-            if rec.expiry is not None:
-                rec.expiry.cancel()
+        if self._sweep is not None:
+            self._sweep.cancel()
+            self._sweep = None
 
     # ---- execute
 
@@ -286,16 +287,14 @@ class Runtime:
             self._restore_state(ex)
         self._counts[outcome.kind] += 1
         self.pubsub.publish(["command", ex.command, ex.id], ex.event_for(outcome))
+        self._done[ex.id] = outcome
         loop = asyncio.get_running_loop()
-        expiry = loop.call_later(self.result_ttl, self._expire, ex.id) \
-            if self.result_ttl >= 0 else None
-        self._done[ex.id] = _Record(outcome, expiry)
-        while len(self._done) > self.max_outcomes:  # oldest first: dicts keep order
-            oldest = next(iter(self._done))
-            rec = self._done[oldest]
-            if rec.expiry is not None:
-                rec.expiry.cancel()
-            self._expire(oldest)
+        deadline = loop.time() + self.result_ttl if self.result_ttl >= 0 else math.inf
+        self._expiry.append((deadline, ex.id))
+        while len(self._expiry) > self.max_outcomes:  # the oldest go first
+            self._expire(self._expiry.popleft()[1])
+        if self._sweep is None and deadline != math.inf:
+            self._sweep = loop.call_at(deadline + self._slack(), self._sweep_expired)
         fut = self._waiters.pop(ex.id, None)
         if fut is not None and not fut.done():
             fut.set_result(outcome)
@@ -329,6 +328,18 @@ class Runtime:
         else:
             log.warning("%s %s: next_state %s ignored: the robot is %s", ex.command, ex.id,
                         state, self.safety.state.value)
+
+    def _slack(self) -> float:
+        return min(SWEEP_SLACK, self.result_ttl / 20)
+
+    def _sweep_expired(self) -> None:
+        self._sweep = None
+        loop = asyncio.get_running_loop()
+        now, q = loop.time(), self._expiry
+        while q and q[0][0] <= now:
+            self._expire(q.popleft()[1])
+        if q and q[0][0] != math.inf:
+            self._sweep = loop.call_at(q[0][0] + self._slack(), self._sweep_expired)
 
     def _expire(self, exec_id: str) -> None:
         self._done.pop(exec_id, None)
@@ -432,9 +443,9 @@ class Runtime:
 
     def poll(self, exec_id: str) -> Outcome | None:
         """The Outcome, or None while running; `unknown_execution` otherwise."""
-        rec = self._done.get(exec_id)
-        if rec is not None:
-            return rec.outcome
+        outcome = self._done.get(exec_id)
+        if outcome is not None:
+            return outcome
         if exec_id in self._running:
             return None
         raise BbdError(ErrorKind.UNKNOWN_EXECUTION, f"unknown execution {exec_id!r}",
