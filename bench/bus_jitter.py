@@ -26,11 +26,19 @@ FeetechBus run in this process against a second emulated chain, next to the
 wire-time floor at the baud rate (bytes on the wire x 10 bits / baud; the
 pty itself has no baud timing, so what is measured is the software path).
 
+Real-time: ``--realtime N`` sets ``realtime_priority = N`` on the bus
+(SCHED_FIFO for the bus thread, and the child's loop when isolated); the
+"sched" column is what the bus thread read back. ``--rt-emulator`` puts the
+emulator's pty thread (the servos' stand-in, in this process) under SCHED_FIFO
+too: real servos answer from their own MCU, not from a CPU the load competes
+for, so without it part of the lateness under load is the emulator's.
+
 Goal: p99 jitter under 1 ms.
 
     python bench/bus_jitter.py               # ~50 s: 8 s windows
     python bench/bus_jitter.py --quick       # ~15 s: 2 s windows
     python bench/bus_jitter.py --window 30 --rates 100 200 500 1000
+    python bench/bus_jitter.py --isolate --realtime 10 --rt-emulator --rates 500
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import statistics
 import sys
 import time
@@ -88,11 +97,31 @@ def isolate(robot: Path) -> Path:
     return robot
 
 
+def realtime(robot: Path, priority: int) -> Path:
+    """The robot file with ``realtime_priority`` on its bus (0: unchanged)."""
+    if priority:
+        robot.write_text(robot.read_text().replace(
+            "[buses.arm]\n", f"[buses.arm]\nrealtime_priority = {priority}\n"))
+    return robot
+
+
+def emulator_realtime(rig: FeetechRig, priority: int) -> str:
+    """SCHED_FIFO for the emulator's pty thread; what it got ("refused: ...")."""
+    tid = rig.link._thread.native_id  # the bench owns the rig and its thread
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as e:
+        return f"refused: {e.strerror}"
+    return f"fifo {os.sched_getparam(tid).sched_priority}"
+
+
 def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str,
-            gc: str = "on", isolated: bool = False) -> dict[str, Any]:
+            gc: str = "on", isolated: bool = False, rt: int = 0,
+            rt_emulator: bool = False) -> dict[str, Any]:
     with FeetechRig.start(rate_hz=rate) as rig, \
-            Daemon.start(isolate(rig.robot) if isolated else rig.robot, loop=loop,
-                         gc=gc) as daemon:
+            Daemon.start(realtime(isolate(rig.robot) if isolated else rig.robot, rt),
+                         loop=loop, gc=gc) as daemon:
+        emulator = emulator_realtime(rig, rt or 10) if rt_emulator else "other"
         out = call_once(daemon.socket, "execute", {"command": "arm", "wait": True})
         if not out["ok"]:
             raise RuntimeError(f"arm failed: {out}")
@@ -124,6 +153,7 @@ def run_one(rate: float, loaded: bool, warmup: float, window: float, loop: str,
         "late_us": hw["lateness_us"], "cpu_us": hw["tick_cpu_us"],
         "lag_max_ms": stats.get("loop", {}).get("lag_max_ms", math.nan),
         "daemon_cpu": cpu, "load_rate": load_rate, "load": load_avg(),
+        "sched": hw.get("sched", "?"), "emulator": emulator,
     }
 
 
@@ -175,14 +205,22 @@ def main(argv: list[str] | None = None) -> int:
                     "sitecustomize) to separate GC pauses from GIL contention")
     ap.add_argument("--isolate", action="store_true",
                     help="the bus in a child process (isolate = true)")
+    ap.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                    help="realtime_priority = PRIO on the bus (SCHED_FIFO; 0 = off)")
+    ap.add_argument("--rt-emulator", action="store_true",
+                    help="the emulator's pty thread under SCHED_FIFO as well (at PRIO, "
+                    "or 10)")
     a = ap.parse_args(argv)
     window, warmup = (2.0, 0.5) if a.quick else (a.window, 1.0)
     header("Bus loop jitter (6 x STS3215, Feetech)", __doc__.split("\n\n", 1)[1]
            .rsplit("\n\n", 1)[0], f"{a.loop} (daemon and load clients)"
-           + ("; bus isolated in a child process" if a.isolate else ""))
+           + ("; bus isolated in a child process" if a.isolate else "")
+           + (f"; realtime_priority = {a.realtime}" if a.realtime else "")
+           + ("; emulator thread SCHED_FIFO" if a.rt_emulator else ""))
     if a.gc == "off":
         print("DIAGNOSTIC RUN: the daemon's garbage collector is disabled\n")
-    results = [run_one(rate, loaded, warmup, window, a.loop, a.gc, a.isolate)
+    results = [run_one(rate, loaded, warmup, window, a.loop, a.gc, a.isolate, a.realtime,
+                       a.rt_emulator)
                for rate in a.rates for loaded in (False, True)]
     rows = []
     for r in results:
@@ -195,11 +233,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['cpu_us']['p50']:.0f} / {r['cpu_us']['p99']:.0f}",
             f"{r['missed']} / {r['wire_missed']}", r["failed"], r["faults"],
             f"{r['lag_max_ms']:.1f}",
-            f"{r['daemon_cpu'] * 100:.0f} %", r["load"]])
+            f"{r['daemon_cpu'] * 100:.0f} %", r["sched"], r["emulator"], r["load"]])
     print(table(["rate", "RPC load", "achieved Hz", "wire lateness p50/p99/max us",
                  "thread lateness p50/p99/max us", "tick CPU p50/p99 us",
                  "missed (stats / wire)", "failed", "bus faults", "loop lag max ms",
-                 "daemon CPU",
+                 "daemon CPU", "bus sched", "emulator sched",
                  "load"], rows))
     print()
     worst = max(max(r["wire"].p99, r["late_us"]["p99"]) for r in results)

@@ -512,6 +512,9 @@ async def _serve(conn: Connection, bus: Bus, beat: Any) -> None:
         # also from a slow thread: a long scan beats the bus's heartbeat without
         # handing readings over. Slow, because every wake-up takes the GIL from
         # the bus thread (at a period / 2 it cost a 500 Hz bus its idle jitter).
+        # Real-time like the bus: preempted while holding the GIL, it would
+        # hold up a SCHED_FIFO bus thread waiting for it.
+        apply_realtime(bus.name, bus.config.realtime_priority)
         while not stop_beat.wait(BEAT_COPY_S):
             beat.value = bus.last_beat
 

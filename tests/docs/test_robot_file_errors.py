@@ -120,11 +120,13 @@ CASES: list[tuple[str, str]] = [
     (edit('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nbaud = 115200'),
      "buses.b.baud: unknown key; expected one of: driver, port, baudrate, rate_hz, "
      "stall_ticks, stall_min_ms, retries, degraded_after, down_after, timeout_ms, address, "
-     "frequency, osc_hz, bus_watchdog_ms, isolate"),
+     "frequency, osc_hz, bus_watchdog_ms, isolate, realtime_priority"),
     (edit('driver = "feetech"', 'driver = "feetch"'), "buses.b.driver: unknown driver "
      "'feetch'; expected one of: feetech, dynamixel, pca9685, mujoco"),
     (edit('port = "/dev/ttyUSB0"\n', 'port = "/dev/ttyUSB0"\nrate_hz = 0\n'),
      "buses.b.rate_hz: expected a number greater than 0, got 0.0"),
+    (edit('port = "/dev/ttyUSB0"\n', 'port = "/dev/ttyUSB0"\nrealtime_priority = 100\n'),
+     "buses.b.realtime_priority: expected 0 (off) or a SCHED_FIFO priority 1..99, got 100"),
     (BASE + '[simulation]\nengine = "gazebo"\n',
      "simulation.engine: unknown engine 'gazebo'; expected one of: mujoco"),
     (BASE + '[simulation]\nengine = "mujoco"\ntimestep = "2 ms"\n',
