@@ -456,9 +456,17 @@ def cmd_cancel(c: Ctx) -> int:
 
 
 def cmd_estop(c: Ctx) -> int:
-    state = c.client.disarm(c.ns.reason or "bbctl estop")
-    c.out(f"safety: {state}", {"state": state})
-    return Exit.OK
+    r = c.client.estop(c.ns.reason or "bbctl estop")
+
+    def text() -> str:
+        if r.cut_ms is None:
+            return f"safety: {r.state} (through the main socket: the daemon has no e-stop socket)"
+        cut = ", ".join(f"{bus} {what}" for bus, what in r.torque_off.items()) or "no buses"
+        line = f"safety: {r.state}\ntorque off: {cut} ({r.cut_ms:.2f} ms)"
+        return line if r.confirmed else f"{line}\nnot confirmed: {r.message}"
+
+    c.out(text, msgspec.structs.asdict(r))
+    return Exit.OK if r.confirmed else Exit.FAILED
 
 
 def cmd_force_disarm(c: Ctx) -> int:

@@ -379,7 +379,26 @@ class Client:
         raw = await self._request("safety.disarm", {"reason": reason})
         return decode_as(raw, schema.SafetyResult).state
 
-    estop = disarm
+    async def estop(self, reason: str = "client estop") -> schema.SafetyResult:
+        """E-stop through the daemon's e-stop socket (``<socket>-estop.sock``,
+        served by threads of its own, so a busy event loop does not delay it):
+        torque off on every bus at once, then the full disarm. When the daemon
+        has no e-stop socket, ``safety.disarm`` on this connection (the result's
+        `cut_ms` is then None).
+
+        Example::
+
+            r = await client.estop("operator pressed stop")
+            r.state, r.torque_off        # "disarmed", {"arm": "sent"}
+        """
+        params = {"reason": reason}
+        try:
+            async with Client(schema.estop_socket(self.path), client_name=self.client_name,
+                              connect_timeout=self.connect_timeout) as e:
+                raw = await e._request("safety.disarm", params)
+        except ConnectError:
+            raw = await self._request("safety.disarm", params)
+        return decode_as(raw, schema.SafetyResult)
 
     async def force_disarm(self) -> str:
         return decode_as(await self._request("safety.force_disarm"), schema.SafetyResult).state

@@ -25,6 +25,7 @@ import msgspec
 
 from bbctl.base import (
     CommandFailed,
+    ConnectError,
     ConnectionLost,
     RpcError,
     cancel_params,
@@ -326,7 +327,26 @@ class SyncClient:
         return decode_as(self._request("safety.disarm", {"reason": reason}),
                          schema.SafetyResult).state
 
-    estop = disarm
+    def estop(self, reason: str = "bbctl estop") -> schema.SafetyResult:
+        """E-stop through the daemon's e-stop socket (``<socket>-estop.sock``,
+        served by threads of its own, so a busy event loop does not delay it):
+        torque off on every bus at once, then the full disarm. When the daemon
+        has no e-stop socket, ``safety.disarm`` on this connection (the result's
+        `cut_ms` is then None).
+
+        Example::
+
+            r = client.estop("operator pressed stop")
+            r.state, r.torque_off        # "disarmed", {"arm": "sent"}
+        """
+        params = {"reason": reason}
+        try:
+            with SyncClient(schema.estop_socket(self.path), client_name=self.client_name,
+                            connect_timeout=self.connect_timeout) as e:
+                raw = e._request("safety.disarm", params)
+        except ConnectError:
+            raw = self._request("safety.disarm", params)
+        return decode_as(raw, schema.SafetyResult)
 
     def force_disarm(self) -> str:
         return decode_as(self._request("safety.force_disarm"), schema.SafetyResult).state

@@ -31,12 +31,13 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Coroutine
+from concurrent.futures import Future as ConcurrentFuture
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import bbd
-from bbd.errors import BbdError, ConfigError
+from bbd.errors import BbdError, ConfigError, ErrorKind
 from bbd.rpc.schema import DEFAULT_SOCKET, user_socket
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ if TYPE_CHECKING:
     from bbd.hardware import Hardware
     from bbd.params import ParamStore
     from bbd.robot import Robot
+    from bbd.rpc.estop import EstopServer
     from bbd.rpc.server import Server
     from bbd.runtime import Runtime
     from bbd.systemd import Notifier
@@ -334,6 +336,7 @@ class Daemon:
         self.notifier: Notifier | None = None
         self.socket_path: str | None = None
         self.owns_socket = False
+        self.estop: EstopServer | None = None
         self.started_at = time.time()
         self._stop = asyncio.Event()
         self._stop_reason = ""
@@ -347,6 +350,7 @@ class Daemon:
         self._status_at = -1e9  # loop time of the last STATUS= update
         self._status_sent = ""  # the last STATUS= text, not repeated
         self.loop_lag = _LagMeter()
+        self.gc_meter = _GcMeter()
 
     # ---- entry
     async def run(self) -> int:
@@ -420,6 +424,8 @@ class Daemon:
             started_at=self.started_at,
         )
         self.server.stats_sources["loop"] = self.loop_lag.stats
+        self.server.stats_sources["gc"] = self.gc_meter.stats
+        self.gc_meter.install()
         self._serve_params()
         await self._start_hardware(loaded.robot)
         self._spawn(self.loop_lag.run())
@@ -431,6 +437,7 @@ class Daemon:
             await self.server.start_unix(self.socket_path, group=cfg.socket_group or None)
             self.owns_socket = True
             log.info("listening on %s", self.socket_path)
+        self._start_estop(loop, activated[1:], cfg.socket_group or None)
 
         self._watch_status()
         self._status_sent = self.status_text()
@@ -441,6 +448,24 @@ class Daemon:
         self.serving = True
         self._start_watchdog()
         log.info("ready: %s", self.status_text())
+
+    def _start_estop(self, loop: asyncio.AbstractEventLoop, activated: list[Any],
+                     group: str | None) -> None:
+        """The e-stop socket (bbd/rpc/estop.py): the second socket systemd
+        passed, else bound next to the main one."""
+        from bbd.rpc.estop import EstopServer
+        from bbd.rpc.schema import estop_socket
+
+        assert self.server is not None and self.socket_path is not None
+        self.estop = EstopServer(_EstopTarget(self, loop), self.server.access)
+        if activated:
+            self.estop.start_socket(activated[0])
+            log.info("e-stop socket passed by systemd")
+        else:
+            path = estop_socket(self.socket_path)
+            self.estop.start_unix(path, group=group)
+            log.info("e-stop socket %s", path)
+        self.server.stats_sources["estop"] = self.estop.stats
 
     async def _build_runtime(self, robot: Robot) -> Runtime:
         from bbd.runtime import Runtime
@@ -545,6 +570,9 @@ class Daemon:
         if self.socket_path and self.owns_socket:
             with contextlib.suppress(OSError):
                 os.unlink(self.socket_path)
+        if self.estop is not None and self.estop.path:
+            with contextlib.suppress(OSError):
+                os.unlink(self.estop.path)
         os._exit(EXIT_FORCED)
 
     def _on_sighup(self) -> None:
@@ -737,6 +765,8 @@ class Daemon:
                 except Exception:
                     log.exception("saving the parameters failed")
             await self._stop_hardware()
+        if self.estop is not None:  # open to the last: it works while the buses stop
+            await asyncio.to_thread(self.estop.close)
         if self.server is not None:
             await self.server.close(grace=1.0)
         for t in list(self._tasks):
@@ -745,6 +775,7 @@ class Daemon:
             await asyncio.gather(*self._tasks, return_exceptions=True)
         if self.notifier is not None:
             self.notifier.close()
+        self.gc_meter.uninstall()
 
     def _stop_budget(self) -> contextlib.AbstractAsyncContextManager[None]:
         """While disarming and stopping buses, ask systemd for more time than
@@ -759,6 +790,39 @@ class Daemon:
         task = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+
+class _EstopTarget:
+    """What the e-stop socket's threads act on: the daemon's current
+    hardware and runtime (both replaced by a reload), read at each call."""
+
+    def __init__(self, daemon: Daemon, loop: asyncio.AbstractEventLoop) -> None:
+        self._d = daemon
+        self._loop = loop
+
+    @property
+    def robot(self) -> str:
+        rt = self._d.runtime
+        return rt.robot.name if rt is not None else ""
+
+    def cut_torque(self) -> dict[str, str]:
+        hw = self._d.hardware
+        return hw.cut_torque() if hw is not None else {}
+
+    def disarm(self, reason: str) -> ConcurrentFuture[str]:
+        rt = self._d.runtime
+        try:
+            if rt is None:
+                raise BbdError(ErrorKind.UNAVAILABLE, "the daemon is starting or stopping")
+            return asyncio.run_coroutine_threadsafe(rt.estop(reason), self._loop)
+        except (BbdError, RuntimeError) as e:  # RuntimeError: the loop has closed
+            fut: ConcurrentFuture[str] = ConcurrentFuture()
+            fut.set_exception(e)
+            return fut
+
+    def safety_state(self) -> str:
+        rt = self._d.runtime
+        return rt.safety.state.value if rt is not None else "unknown"
 
 
 class _LagMeter:
@@ -793,6 +857,40 @@ class _LagMeter:
             # live asyncio tasks: a leak (per request, per connection) shows here
             "tasks": len(asyncio.all_tasks()),
         }
+
+
+class _GcMeter:
+    """Pauses of the cyclic garbage collector: a collection holds the GIL, so
+    a long one delays the bus threads and the e-stop threads as well as the
+    loop. `stats` shows how many and how long, per generation."""
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.max_ms = [0.0, 0.0, 0.0]
+        self.total_ms = [0.0, 0.0, 0.0]
+        self._t0 = 0.0
+
+    def install(self) -> None:
+        if self._on_gc not in gc.callbacks:
+            gc.callbacks.append(self._on_gc)
+
+    def uninstall(self) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        g = info.get("generation", 0)
+        ms = (time.perf_counter() - self._t0) * 1e3
+        self.count[g] += 1
+        self.total_ms[g] += ms
+        self.max_ms[g] = max(self.max_ms[g], ms)
+
+    def stats(self) -> dict[str, Any]:
+        return {f"gen{g}": {"collections": self.count[g], "max_ms": round(self.max_ms[g], 3),
+                            "total_ms": round(self.total_ms[g], 1)} for g in range(3)}
 
 
 # --------------------------------------------------------------------------- helpers

@@ -222,6 +222,33 @@ class Hardware:
             out.update(slot.bus.goals())
         return out
 
+    def cut_torque(self) -> dict[str, str]:
+        """Any thread but the loop's: torque off now on every bus that may be
+        energized (`Bus.cut_torque`, from the calling thread), one bus after
+        the other; what happened per bus: ``sent``, ``off`` (not energized),
+        ``no emergency path`` or ``failed: <why>``. The e-stop socket's first
+        step; the loop's disarm follows and confirms.
+
+        Example::
+
+            hardware.cut_torque()     # {"arm": "sent"}
+        """
+        out: dict[str, str] = {}
+        for name, slot in list(self.slots.items()):
+            bus = slot.bus
+            if not bus.torque_on:
+                out[name] = "off"
+                continue
+            try:
+                bus.cut_torque()
+            except NotImplementedError:
+                out[name] = "no emergency path"
+            except Exception as e:
+                out[name] = f"failed: {e}"
+            else:
+                out[name] = "sent"
+        return out
+
     # ---- health --------------------------------------------------------------------------
 
     def healthy(self) -> bool:

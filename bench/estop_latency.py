@@ -51,10 +51,14 @@ from benchlib import (
     table,
 )
 
+from bbd.rpc.schema import estop_socket
+
 
 async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
-                 until: threading.Event | None = None) -> dict[str, Any]:
+                 until: threading.Event | None = None, via: str = "estop") -> dict[str, Any]:
     c = await RawClient.connect(sock)
+    # the e-stop socket (its own threads) or the main socket (the event loop)
+    e = await RawClient.connect(estop_socket(sock)) if via == "estop" else c
     wire: list[float] = []
     answer: list[float] = []
     missing = 0
@@ -69,13 +73,13 @@ async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
             await c.call("safety.disarm", {"reason": "bench reset"})
             continue
         await asyncio.sleep(random.random() / rate)
-        rid = c.next_id
-        c.next_id += 1
+        rid = e.next_id
+        e.next_id += 1
         fut: asyncio.Future[Any] = loop.create_future()
-        c.pending[rid] = fut
+        e.pending[rid] = fut
         frame = request_frame(rid, "safety.disarm", {"reason": "bench"})
         t0 = time.monotonic()
-        c.write_raw(frame)
+        e.write_raw(frame)
         res = await fut
         t1 = time.monotonic()
         if res.get("error") is not None or res["result"]["state"] != "disarmed":
@@ -92,17 +96,20 @@ async def estops(rig: FeetechRig, sock: str, n: int, rate: float,
             missing += 1
         else:
             wire.append((first - t0) * 1e6)
+    gc_stats = (await c.call("stats")).get("gc", {})
     c.close()
+    if e is not c:
+        e.close()
     return {"wire": Dist.of(wire), "answer": Dist.of(answer), "missing": missing,
-            "arm_failures": arm_failures, "load": load_avg()}
+            "arm_failures": arm_failures, "load": load_avg(), "gc": gc_stats}
 
 
 def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
-             window: float = 30.0, loop: str = "uvloop") -> dict[str, Any]:
+             window: float = 30.0, loop: str = "uvloop", via: str = "estop") -> dict[str, Any]:
     """`n` e-stops; loaded: as many of `n` as fit in the load's `window` seconds
     (under load one arm + e-stop cycle takes 0.1-0.3 s here)."""
     if not loaded:
-        res = run(estops(rig, daemon.socket, n, rate), loop)
+        res = run(estops(rig, daemon.socket, n, rate, via=via), loop)
         res["cmd_rate"] = 0.0
         return res
     done = threading.Event()
@@ -121,7 +128,7 @@ def run_case(rig: FeetechRig, daemon: Daemon, n: int, rate: float, loaded: bool,
     th.start()
     started.wait()
     time.sleep(1.5)  # the client process is up and loading the daemon
-    res = run(estops(rig, daemon.socket, n, rate, until=done), loop)
+    res = run(estops(rig, daemon.socket, n, rate, until=done, via=via), loop)
     th.join(60)
     w = box[0] if box else None
     res["cmd_rate"] = w.result["ok"] / w.result["seconds"] if w else 0.0
@@ -147,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop", choices=["uvloop", "asyncio"], default="uvloop")
     ap.add_argument("--isolate", action="store_true",
                     help="the bus in a child process (isolate = true)")
+    ap.add_argument("--via", choices=["estop", "main", "both"], default="both",
+                    help="send safety.disarm on the e-stop socket (served by threads "
+                    "of its own), on the main socket (the event loop), or both in turn")
     a = ap.parse_args(argv)
     n, n_loaded, window = (60, 60, 6.0) if a.quick else (a.n, a.loaded_n, a.load_window)
     header("E-stop latency (safety.disarm -> torque-off frame)",
@@ -155,21 +165,29 @@ def main(argv: list[str] | None = None) -> int:
            + ("; bus isolated in a child process" if a.isolate else ""))
     rows = []
     worst = 0.0
+    vias = ["estop", "main"] if a.via == "both" else [a.via]
     with FeetechRig.start(rate_hz=a.rate) as rig, \
             Daemon.start(isolate(rig.robot) if a.isolate else rig.robot, loop=a.loop) as d:
-        for loaded in (False, True):
-            r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window, a.loop)
+        for via, loaded in [(v, ld) for v in vias for ld in (False, True)]:
+            r = run_case(rig, d, n_loaded if loaded else n, a.rate, loaded, window, a.loop, via)
             w, ans = r["wire"], r["answer"]
-            worst = max(worst, w.p99)
+            if via == "estop":  # the path bbctl estop takes; the goal's
+                worst = max(worst, w.p99)
+            gcs = r["gc"]
+            print(f"  {via} {'loaded' if loaded else 'idle'}: daemon GC so far "
+                  + ", ".join(f"{g} {v['collections']}x max {v['max_ms']:.1f} ms"
+                              for g, v in gcs.items()), flush=True)
             load = (f"loaded ({r['cmd_rate']:,.0f} ok cmd/s, {r['answers']:,.0f} answers/s)"
                     if loaded else "idle")
-            rows.append([f"{a.rate:g} Hz", load, w.n, f"{w.p50 / 1e3:.2f}", f"{w.p99 / 1e3:.2f}",
+            rows.append([f"{via} socket", f"{a.rate:g} Hz", load, w.n, f"{w.p50 / 1e3:.2f}",
+                         f"{w.p99 / 1e3:.2f}",
                          f"{w.max / 1e3:.2f}", f"{ans.p50 / 1e3:.2f} / {ans.p99 / 1e3:.2f} / "
                          f"{ans.max / 1e3:.2f}", r["missing"], r["load"]])
-    print(table(["bus", "RPC load", "n", "wire p50 ms", "wire p99 ms", "wire max ms",
+    print(table(["via", "bus", "RPC load", "n", "wire p50 ms", "wire p99 ms", "wire max ms",
                  "answer p50/p99/max ms", "no frame", "load"], rows))
     print()
-    print(f"worst p99 {worst / 1e3:.2f} ms ({'MET' if worst < 5000 else 'NOT MET'}: "
+    verdict = "MET" if worst < 5000 else "NOT MET"
+    print(f"worst p99 through the e-stop socket {worst / 1e3:.2f} ms ({verdict}: "
           "goal p99 < 5 ms)")
     return 0
 

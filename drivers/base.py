@@ -360,8 +360,10 @@ class Bus(abc.ABC):
                 goals, vels = dict(self._goals), dict(self._velocities)
             self.write(goals, vels)
             self.prepare_emergency()
-            self.torque(True)
+            # set first: from here torque may be on, and an e-stop from another
+            # thread (cut_torque) acts only on a bus that may be energized
             self.torque_on = True
+            self.torque(True)
 
         await self.call(op, timeout)
 

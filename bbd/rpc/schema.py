@@ -43,6 +43,20 @@ def user_socket() -> str:
         return os.path.join(base, "bbd", "bbd.sock")
     return f"/tmp/bbd-{os.getuid()}/bbd.sock"
 
+def estop_socket(path: str) -> str:
+    """The e-stop socket next to the main socket `path`: ``-estop`` before the
+    extension (PROTOCOL.md "The e-stop socket").
+
+    Example::
+
+        estop_socket("/run/bbd/bbd.sock")     # "/run/bbd/bbd-estop.sock"
+    """
+    import os
+
+    root, ext = os.path.splitext(path)
+    return f"{root}-estop{ext or '.sock'}"
+
+
 # ids are uint on the wire; msgspec bounds stop at int64, which no client reaches
 UInt = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 Seconds = Annotated[float, msgspec.Meta(ge=0)]
@@ -346,8 +360,19 @@ class JointSample(msgspec.Struct, kw_only=True):
     ts: float = 0.0
 
 
-class SafetyResult(msgspec.Struct):
+class SafetyResult(msgspec.Struct, kw_only=True, omit_defaults=True):
+    """``safety.disarm``'s answer. The main socket sends only `state`. The
+    e-stop socket adds what its thread did before the loop was asked:
+    `torque_off` per bus (``sent``, ``off``: not energized, ``no emergency
+    path``, ``failed: <why>``), `cut_ms` (time to send them), and `confirmed`
+    false when the loop did not finish the disarm in time (`message` says
+    why; the torque-off was still sent)."""
+
     state: str
+    torque_off: dict[str, str] = {}
+    confirmed: bool = True
+    cut_ms: float | None = None
+    message: str = ""
 
 
 class ParamInfo(msgspec.Struct, kw_only=True):

@@ -284,7 +284,7 @@ def test_daemon_with_an_isolated_bus_arms_moves_and_estops(tmp_path: Path) -> No
                 assert c.execute_wait("move_to", {"positions": {"j1": 0.3}}, timeout=10.0).ok
                 assert abs(c.joints()["j1"].position - 0.3) < 0.03
                 link.frames.clear()
-                assert c.estop("test") == "disarmed"
+                assert c.estop("test").state == "disarmed"
                 assert link.wait_frame(lambda p: p.encode() == ESTOP_PACKET, 5.0) is not None
                 assert chain.get(1, Reg.TORQUE_ENABLE) == 0
                 assert chain.get(2, Reg.TORQUE_ENABLE) == 0

@@ -101,7 +101,10 @@ def test_arm_disarm_estop(d: Daemon) -> None:
     assert bbctl(d, "disarm").returncode == 0
     assert bbctl(d, "arm").returncode == 0
     r = bbctl(d, "estop", "--json")
-    assert r.returncode == 0 and _json(r) == {"state": "disarmed"}
+    out = _json(r)
+    assert r.returncode == 0 and out["state"] == "disarmed" and out["confirmed"] is True
+    assert out["cut_ms"] is not None, "bbctl estop goes through the e-stop socket"
+    assert out["torque_off"] == {}  # this robot has no buses
     assert bbctl(d, "force-disarm").returncode == 3  # only valid in error
 
 

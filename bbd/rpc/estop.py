@@ -1,0 +1,290 @@
+"""The e-stop socket: ``safety.disarm`` served by threads, off the event loop.
+
+Why: on the main socket an e-stop request is one more frame in the event
+loop's queue; under a saturating RPC load it waited 30 ms and more before
+anything reached the servos (bench/README.md). Here a thread of its own
+blocks in ``recv`` on each connection; when a ``safety.disarm`` arrives it
+cuts torque on every bus from that thread (`Bus.cut_torque`: the driver's
+emergency torque-off, goals held) and only then asks the loop for the full
+disarm (cancel every command, disarm, confirm), whose result it answers with.
+A wedged loop does not stop the torque-off; the answer then says the disarm
+was not confirmed.
+
+Same framing and messages as the main socket (PROTOCOL.md), same access
+rules (``safety.disarm`` is for operators), three methods: ``hello``,
+``ping``, ``safety.disarm``. Anything else is ``unknown_method``.
+
+Example::
+
+    server = EstopServer(target, access=AccessPolicy())
+    server.start_unix("/run/bbd/bbd-estop.sock", group="bbd")
+    ...                                   # bbctl estop connects here first
+    server.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import struct
+import threading
+import time
+from collections.abc import Mapping
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from typing import Any, Protocol
+
+import msgspec
+
+import bbd
+from bbd.errors import BbdError, ErrorKind
+from bbd.rpc import schema
+from bbd.rpc.framing import FrameDecoder, FrameTooLarge, encode_frame
+from bbd.rpc.schema import Method, Role
+
+log = logging.getLogger("bbd.rpc.estop")
+
+#: an e-stop request is tiny: a larger frame is not one
+ESTOP_MAX_FRAME = 64 * 1024
+#: connections served at once (each has a thread); more are answered `busy`
+MAX_CONNECTIONS = 16
+#: how long the answer waits for the loop's disarm to be confirmed
+CONFIRM_TIMEOUT = 5.0
+_PEERCRED = struct.Struct("3i")
+
+
+class EstopTarget(Protocol):
+    """What the e-stop socket acts on. Every method is called from an e-stop
+    thread, never from the loop.
+
+    Example::
+
+        class Target:
+            robot = "so101"
+            def cut_torque(self): return hardware.cut_torque()
+            def disarm(self, reason): return asyncio.run_coroutine_threadsafe(
+                runtime.estop(reason), loop)
+            def safety_state(self): return runtime.safety.state.value
+    """
+
+    @property
+    def robot(self) -> str: ...
+
+    def cut_torque(self) -> dict[str, str]:
+        """Torque off on every bus now, from this thread; per bus what happened."""
+        ...
+
+    def disarm(self, reason: str) -> Future[str]:
+        """The loop's full e-stop (cancel all, disarm, confirm): its safety state."""
+        ...
+
+    def safety_state(self) -> str:
+        """The safety state as the loop last set it (read without the loop)."""
+        ...
+
+
+class Access(Protocol):
+    def role_for(self, uid: int, gid: int) -> Role: ...
+
+
+class EstopServer:
+    """Threads serving the e-stop socket. See the module doc."""
+
+    def __init__(self, target: EstopTarget, access: Access,
+                 confirm_timeout: float = CONFIRM_TIMEOUT,
+                 max_connections: int = MAX_CONNECTIONS) -> None:
+        self.target = target
+        self.access = access
+        self.confirm_timeout = confirm_timeout
+        self.max_connections = max_connections
+        self.path: str | None = None
+        self._sock: socket.socket | None = None
+        self._accept_thread: threading.Thread | None = None
+        self._conns: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self._closing = False
+        self.served = 0
+        self.last_cut_ms: float | None = None
+
+    def start_unix(self, path: str, group: str | None = "bbd", mode: int = 0o660) -> None:
+        """Bind `path` (like the main socket: mode, group, stale file replaced)."""
+        from bbd.rpc.server import bind_unix
+
+        self.start_socket(bind_unix(path, group=group, mode=mode))
+        self.path = path
+
+    def start_socket(self, sock: socket.socket) -> None:
+        """Serve a listening socket (bound here or passed by systemd)."""
+        sock.setblocking(True)
+        self._sock = sock
+        self._accept_thread = threading.Thread(target=self._accept, name="estop-accept",
+                                               daemon=True)
+        self._accept_thread.start()
+
+    def close(self) -> None:
+        """Stop accepting, close every connection, unlink a socket bound here."""
+        self._closing = True
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)  # wakes the thread blocked in accept
+            sock.close()
+        with self._lock:
+            conns = list(self._conns)
+        for c in conns:
+            with contextlib.suppress(OSError):
+                c.shutdown(socket.SHUT_RDWR)
+        if self._accept_thread is not None:
+            self._accept_thread.join(2.0)
+        if self.path is not None:
+            from bbd.rpc.server import remove_socket
+
+            remove_socket(self.path)
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            n = len(self._conns)
+        return {"path": self.path, "connections": n, "served": self.served,
+                "last_cut_ms": self.last_cut_ms}
+
+    # ---- threads
+
+    def _accept(self) -> None:
+        while not self._closing and self._sock is not None:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:
+                if self._closing:
+                    return
+                time.sleep(0.05)  # EMFILE and the like: do not spin
+                continue
+            with self._lock:
+                full = len(self._conns) >= self.max_connections
+                if not full:
+                    self._conns.add(conn)
+            if full:
+                self._refuse(conn)
+                continue
+            threading.Thread(target=self._serve, args=(conn,), name="estop-conn",
+                             daemon=True).start()
+
+    def _refuse(self, conn: socket.socket) -> None:
+        err = BbdError(ErrorKind.BUSY, f"the e-stop socket serves {self.max_connections} "
+                       "connections at once; close one, or use the main socket",
+                       limit=self.max_connections)
+        with contextlib.suppress(OSError):
+            conn.settimeout(0.5)
+            conn.sendall(encode_frame(_encode_error(None, err)))
+        conn.close()
+
+    def _serve(self, conn: socket.socket) -> None:
+        try:
+            role = self._role(conn)
+            dec = FrameDecoder(ESTOP_MAX_FRAME)
+            while not self._closing:
+                data = conn.recv(65536)
+                if not data:
+                    return
+                try:
+                    frames = dec.feed(data)
+                except FrameTooLarge as e:
+                    for body in e.frames:
+                        self._answer(conn, role, body)
+                    conn.sendall(encode_frame(_encode_error(None, e)))
+                    return
+                for body in frames:
+                    self._answer(conn, role, body)
+        except OSError:
+            pass  # the peer went away, or close() shut the connection
+        except Exception:
+            log.exception("e-stop connection failed")
+        finally:
+            with self._lock:
+                self._conns.discard(conn)
+            conn.close()
+
+    def _role(self, conn: socket.socket) -> Role:
+        try:
+            raw = conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+        except OSError:
+            return Role.NONE
+        _pid, uid, gid = _PEERCRED.unpack(raw)
+        return self.access.role_for(uid, gid)
+
+    def _answer(self, conn: socket.socket, role: Role, body: bytes) -> None:
+        try:
+            req = _REQUEST.decode(body)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            conn.sendall(encode_frame(_encode_error(None, BbdError(
+                ErrorKind.BAD_REQUEST, f"not a request: {e}; expected a map with "
+                "id (uint), method (str) and params (map)"))))
+            return
+        try:
+            result = self._call(role, req)
+        except BbdError as e:
+            conn.sendall(encode_frame(_encode_error(req.id, e)))
+            return
+        if isinstance(result, msgspec.Struct):  # every field, defaults too: say it all
+            result = msgspec.structs.asdict(result)
+        conn.sendall(encode_frame(_ENCODER.encode({"id": req.id, "result": result})))
+
+    def _call(self, role: Role, req: schema.Request) -> Any:
+        method = req.method
+        if method not in _METHODS:
+            raise BbdError(ErrorKind.UNKNOWN_METHOD, f"the e-stop socket answers only "
+                           f"{', '.join(sorted(_METHODS))}; use the main socket for "
+                           f"{method!r}", method=method, methods=sorted(_METHODS))
+        if not schema.role_allows(role, method):
+            raise BbdError(ErrorKind.FORBIDDEN, f"{method} is not allowed for role "
+                           f"{role.value}", method=method, role=role.value)
+        if method == Method.HELLO:
+            return schema.Hello(protocol=schema.PROTOCOL_VERSION, daemon=bbd.__version__,
+                                robot=self.target.robot, role=role.value)
+        if method == Method.PING:
+            return {}
+        try:
+            params = _DISARM_PARAMS.decode(req.params) if req.params else \
+                schema.SafetyDisarmParams()
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            raise BbdError(ErrorKind.INVALID_PARAMS, f"safety.disarm: {e}; expected "
+                           "{reason?: str}", method=method) from None
+        return self._estop(params.reason or "safety.disarm (e-stop socket)")
+
+    def _estop(self, reason: str) -> schema.SafetyResult:
+        t0 = time.perf_counter()
+        torque = self.target.cut_torque()
+        cut_ms = (time.perf_counter() - t0) * 1e3
+        self.served += 1
+        self.last_cut_ms = round(cut_ms, 3)
+        log.warning("e-stop socket: %s; torque off %s in %.2f ms", reason,
+                    _summary(torque), cut_ms)
+        confirmed, message = True, ""
+        try:
+            state = self.target.disarm(reason).result(self.confirm_timeout)
+        except FutureTimeout:
+            confirmed = False
+            message = (f"torque-off sent, but the daemon did not confirm the disarm within "
+                       f"{self.confirm_timeout:g} s (event loop busy or wedged)")
+            state = self.target.safety_state()
+        except Exception as e:
+            confirmed = False
+            message = f"torque-off sent, but the disarm failed: {e}"
+            state = self.target.safety_state()
+        return schema.SafetyResult(state=state, torque_off=torque, confirmed=confirmed,
+                           cut_ms=round(cut_ms, 3), message=message)
+
+
+_METHODS = frozenset({Method.HELLO.value, Method.PING.value, Method.SAFETY_DISARM.value})
+_REQUEST = msgspec.msgpack.Decoder(schema.Request)
+_DISARM_PARAMS = msgspec.msgpack.Decoder(schema.SafetyDisarmParams)
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def _encode_error(req_id: int | None, e: BbdError) -> bytes:
+    return _ENCODER.encode({"id": req_id, "error": {"kind": str(e.kind), "message": e.message,
+                                                    "data": e.data}})
+
+
+def _summary(torque: Mapping[str, str]) -> str:
+    return ", ".join(f"{b}: {what}" for b, what in torque.items()) or "(no buses)"

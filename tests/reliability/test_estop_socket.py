@@ -1,0 +1,124 @@
+"""The e-stop socket through the real daemon, against an emulated Feetech chain
+on a real pty owned by this test (so the test sees torque on the servos).
+
+What a user depends on: `bbctl estop` (SyncClient.estop) turns torque off on
+the servos even while the daemon's event loop is blocked, then the daemon
+finishes the disarm (commands cancelled, robot disarmed) and says so; the
+main socket's `safety.disarm` keeps working as before.
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from bbd_rel import new_dir, start, until, write_robot
+
+from bbctl.sync import SyncClient
+from bbd.rpc.schema import SafetyResult, estop_socket
+from drivers.emulation import PtyLink
+from drivers.feetech.emulator import FeetechChain
+from drivers.feetech.table import Reg
+
+
+class Rig:
+    def __init__(self) -> None:
+        self.dir = new_dir()
+        self.chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+        self.link = PtyLink(self.chain, link=self.dir / "arm.tty").start()
+        robot = write_robot(self.dir, "emu.toml.in", port=str(self.dir / "arm.tty"))
+        self.d = start(robot=robot, directory=self.dir)
+
+    def torque(self) -> list[int]:
+        with self.chain.lock:
+            return [self.chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2)]
+
+    def close(self) -> None:
+        self.d.close()
+        self.link.stop()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def rig() -> Iterator[Rig]:
+    r = Rig()
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def c(rig: Rig) -> Iterator[SyncClient]:
+    with rig.d.client() as client:
+        yield client
+        assert rig.d.alive(), rig.d.logs()[-3000:]
+        client.cancel(all=True)
+        if client.state().safety != "disarmed":
+            client.disarm("test cleanup")
+
+
+def _arm_and_hold(c: SyncClient, rig: Rig) -> str:
+    c.run("arm")
+    until(lambda: rig.torque() == [1, 1], 2, "torque on")
+    return c.execute("hold")
+
+
+def test_estop_turns_torque_off_while_the_event_loop_is_blocked(rig: Rig,
+                                                                 c: SyncClient) -> None:
+    hold = _arm_and_hold(c, rig)
+    busy_s = 2.5
+    ends: list[float] = []
+
+    def hog() -> None:  # answered once the handler has run: after busy_s
+        with SyncClient(c.path) as c2:
+            c2.execute_wait("busy", {"seconds": busy_s}, timeout=10)
+            ends.append(time.monotonic())
+
+    hogger = threading.Thread(target=hog, daemon=True)
+    hogger.start()
+    time.sleep(0.5)  # the busy handler is blocking the loop by now (checked below)
+    box: list[SafetyResult] = []
+    t0 = time.monotonic()
+    th = threading.Thread(target=lambda: box.append(c.estop("test: loop blocked")), daemon=True)
+    th.start()
+    until(lambda: rig.torque() == [0, 0], 1.0, "torque off on the servos", every=0.005)
+    t_cut = time.monotonic()
+    hogger.join(10)
+    th.join(10)
+    assert ends, "the busy command never answered"
+    # busy began before the e-stop (it ended sooner than busy_s after t0) and
+    # ended after the torque went off: the cut happened while the loop was blocked
+    assert t_cut < ends[0] < t0 + busy_s
+    assert box, "bbctl estop got no answer"
+    r = box[0]
+    assert r.state == "disarmed" and r.confirmed, r
+    assert r.torque_off == {"arm": "sent"} and r.cut_ms is not None
+    out = c.await_(hold, timeout=5)
+    assert out.error is not None and out.error.kind == "cancelled", out
+    assert c.state().safety == "disarmed"
+
+
+def test_estop_when_disarmed_sends_nothing_and_says_so(rig: Rig, c: SyncClient) -> None:
+    r = c.estop("test: already disarmed")
+    assert (r.state, r.torque_off, r.confirmed) == ("disarmed", {"arm": "off"}, True)
+
+
+def test_the_estop_socket_answers_only_what_it_serves(rig: Rig, c: SyncClient) -> None:
+    path = estop_socket(c.path)
+    with SyncClient(path) as e:
+        assert e.hello_result is not None and e.hello_result.role == "operator"
+        with pytest.raises(Exception) as info:
+            e.execute("hold")
+        err: Any = info.value
+        assert err.kind == "unknown_method" and "main socket" in err.message
+        e.ping()  # the connection stays usable after a refusal
+    assert c.stats()["estop"]["path"] == path
+
+
+def test_main_socket_safety_disarm_still_works(rig: Rig, c: SyncClient) -> None:
+    _arm_and_hold(c, rig)
+    assert c.disarm("test: main socket") == "disarmed"
+    until(lambda: rig.torque() == [0, 0], 2, "torque off")
