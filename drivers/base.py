@@ -39,6 +39,7 @@ import functools
 import logging
 import os
 import queue
+import resource
 import threading
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
@@ -628,8 +629,6 @@ def apply_realtime(bus: str, priority: int,
     except OSError as e:
         if bus not in _rt_refused:
             _rt_refused.add(bus)
-            import resource  # Linux only, like the rest of this branch
-
             soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
             log.warning("bus %s: SCHED_FIFO priority %d refused (%s); running at normal "
                         "priority. Needed: RLIMIT_RTPRIO >= %d (now %s; LimitRTPRIO= in "
