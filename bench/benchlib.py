@@ -38,7 +38,8 @@ from typing import Any, TypeVar
 import msgspec
 
 from bbd.rpc.framing import FrameDecoder, encode_frame
-from bbd.testing.notify import NotifyListener, NotifyMessage
+from bbd.testing.daemon import DaemonProcess, child_env
+from bbd.testing.notify import NotifyListener
 
 BENCH = Path(__file__).resolve().parent
 ROOT = BENCH.parent
@@ -200,12 +201,7 @@ def _dump():
 
 
 def bench_env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    for key in ("BBD_CONFIG", "BBD_SOCKET", "NOTIFY_SOCKET", "LISTEN_FDS", "LISTEN_PID"):
-        env.pop(key, None)
-    env.update(extra or {})
-    return env
+    return child_env([ROOT], extra)
 
 
 def workdir(prefix: str = "bbd-bench-") -> Path:
@@ -224,19 +220,13 @@ def robot_file(name: str, directory: Path, **subst: Any) -> Path:
     return out
 
 
-@dataclass
 class Daemon:
     """A running ``python -m bbd``, started and made ready through a real
-    NOTIFY_SOCKET listener (READY=1), never a sleep."""
+    NOTIFY_SOCKET listener (READY=1), never a sleep: a `DaemonProcess`
+    (bbd.testing.daemon) with what the benchmarks read of it."""
 
-    proc: subprocess.Popen[bytes]
-    dir: Path
-    socket: str
-    notify: NotifyListener
-    log_path: Path
-    started: float  # monotonic, just before the exec
-    ready: NotifyMessage | None = None
-    own_dir: bool = True
+    def __init__(self, process: DaemonProcess) -> None:
+        self.process = process
 
     @classmethod
     def start(cls, robot: Path | str, *, loop: str = "uvloop", args: Sequence[str] = (),
@@ -252,41 +242,51 @@ class Daemon:
         both through a ``sitecustomize`` in the daemon's directory, so the
         daemon's code is untouched."""
         d = directory or workdir()
+        pythonpath = [ROOT]
         extra_env: dict[str, str] = {}
         if gc != "on":
             (d / "sitecustomize.py").write_text(_GC_OFF if gc == "off" else _GC_TRACE)
-            path = os.pathsep.join([str(d), str(ROOT), *filter(None, [os.environ.get(
-                "PYTHONPATH")])])
-            extra_env = {"PYTHONPATH": path, "BBD_BENCH_GC_OUT": str(d / "gc.json")}
-        sock = str(d / "bbd.sock")
-        cmd = [sys.executable, *python_args, "-m", "bbd", "--robot", str(robot),
-               "--socket", sock, "--loop", loop, "--log-level", log_level, *args]
-        if config is not None:
-            (d / "bbd.toml").write_text(config)
-            cmd += ["--config", str(d / "bbd.toml")]
-        nl = NotifyListener(abstract=True)
-        log_path = d / "bbd.log"
-        with open(log_path, "wb") as log:
-            t0 = time.monotonic()
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                    env=bench_env({**nl.env(), **extra_env}), cwd=d)
+            pythonpath = [d, ROOT]
+            extra_env = {"BBD_BENCH_GC_OUT": str(d / "gc.json")}
         # the directory (robot copy, log, socket) goes with the daemon either way
-        self = cls(proc, d, sock, nl, log_path, t0, own_dir=True)
-        try:
-            self.ready = nl.wait_for("READY=1", timeout=timeout, proc=proc)
-        except TimeoutError:
-            self.close()
-            raise RuntimeError(f"bbd did not become ready; log:\n{self.logs()}") from None
-        return self
+        process = DaemonProcess(robot, args=args, config=config, loop=loop,
+                                log_level=log_level, directory=d, remove_dir=True,
+                                env=extra_env, pythonpath=pythonpath, python_args=python_args,
+                                ready_timeout=timeout)
+        with contextlib.ExitStack() as on_error:
+            on_error.callback(process.close)
+            process.start()
+            process.wait_ready()
+            on_error.pop_all()
+        return cls(process)
+
+    @property
+    def socket(self) -> str:
+        return self.process.socket
+
+    @property
+    def dir(self) -> Path:
+        return self.process.dir
+
+    @property
+    def notify(self) -> NotifyListener:
+        """Every sd_notify datagram the daemon sent (READY=1, STATUS=, WATCHDOG=1)."""
+        assert self.process.notify is not None
+        return self.process.notify
+
+    @property
+    def proc(self) -> subprocess.Popen[bytes]:
+        assert self.process.proc is not None
+        return self.process.proc
 
     @property
     def pid(self) -> int:
-        return self.proc.pid
+        return self.process.pid
 
     @property
     def ready_s(self) -> float:
-        assert self.ready is not None
-        return self.ready.ts - self.started
+        """Seconds from the spawn to READY=1."""
+        return self.process.ready_s
 
     def gc_pauses(self) -> dict[int, Dist]:
         """Pause (ms) of every collection, by generation, of a daemon started
@@ -300,22 +300,15 @@ class Daemon:
         return {g: Dist.of([r[1] * 1e3 for r in rec if r[0] == g]) for g in (0, 1, 2)}
 
     def logs(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+        return self.process.logs()
 
     def stop(self, timeout: float = 15.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
+        """SIGTERM and the exit code (SIGKILL after `timeout`: a figure is
+        never worth a leftover daemon)."""
+        return self.process.stop(timeout=timeout, check=False)
 
     def close(self) -> None:
-        self.stop()
-        self.notify.close()
-        if self.own_dir:
-            shutil.rmtree(self.dir, ignore_errors=True)
+        self.process.close(grace=15.0)
 
     def __enter__(self) -> Daemon:
         return self

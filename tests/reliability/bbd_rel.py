@@ -16,21 +16,16 @@ Example::
 
 from __future__ import annotations
 
-import os
-import shutil
-import signal
 import subprocess
-import sys
 import tempfile
-import textwrap
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from bbctl.sync import SyncClient
-from bbd.testing.notify import NotifyListener, NotifyMessage
+from bbd.testing.daemon import DaemonProcess
+from bbd.testing.notify import NotifyListener
 from bbd.testing.wire import RawConn, run_as  # noqa: F401 - the suites' tests import them here
 
 HERE = Path(__file__).resolve().parent
@@ -63,58 +58,32 @@ def write_robot(directory: Path, template: str, **subst: str) -> Path:
     return out
 
 
-@dataclass
-class Bbd:
-    """A running `bbd` child process."""
+class Bbd(DaemonProcess):
+    """A running `bbd` child process (`bbd.testing.daemon.DaemonProcess`),
+    with the clients made by `client()` closed along with it."""
 
-    proc: subprocess.Popen[bytes]
-    dir: Path
-    socket: str
-    notify: NotifyListener
-    log_path: Path
-    ready: NotifyMessage | None = None
-    owns_dir: bool = True
-    clients: list[SyncClient] = field(default_factory=list)
+    notify: NotifyListener  # always a listener here (READY=1 is how tests wait)
+    proc: subprocess.Popen[bytes]  # started by start()
 
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def logs(self) -> str:
-        return self.log_path.read_text(errors="replace")
+    def __init__(self, *args: Any, **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.clients: list[SyncClient] = []
 
     def client(self, name: str = "rel") -> SyncClient:
         c = SyncClient(self.socket, client_name=name)
         self.clients.append(c)
         return c
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
     def rss_kb(self) -> int:
         """Resident set size of the daemon (kB)."""
         return proc_status(self.pid)["VmRSS"]
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
-        """Send `sig` and wait for the exit code (fails with the log if it hangs)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise AssertionError(f"bbd did not stop on {sig}; log:\n{self.logs()}") from None
-
-    def close(self) -> None:
+    def close(self, grace: float = 0.0) -> None:
+        """Close the clients, kill the daemon at once (the test is over) and
+        remove the directory if `start` made it."""
         for c in self.clients:
             c.close()
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.notify.close()
-        if self.owns_dir:
-            shutil.rmtree(self.dir, ignore_errors=True)
+        super().close(grace)
 
 
 def proc_status(pid: int) -> dict[str, int]:
@@ -148,30 +117,16 @@ def start(
     `config` is daemon TOML text; ``{dir}`` in it is the daemon's directory."""
     owns = directory is None
     d = directory or new_dir()
-    sock = str(d / "bbd.sock")
-    cmd = [sys.executable, *entry, "--robot", str(robot), "--socket", sock, "--loop", loop,
-           "--log-level", "debug", *args]
-    if config is not None:
-        cfg = d / "bbd.toml"
-        cfg.write_text(textwrap.dedent(config).replace("{dir}", str(d)))
-        cmd += ["--config", str(cfg)]
-    nl = NotifyListener(abstract=True)
-    full_env = {k: v for k, v in os.environ.items()
-                if not k.startswith(("NOTIFY_", "WATCHDOG_", "LISTEN_", "BBD_"))}
-    full_env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(ROOT)])
-    full_env.update(nl.env())
-    full_env.update(env or {})
-    log_path = d / f"bbd-{time.monotonic_ns()}.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=full_env, cwd=d)
-    b = Bbd(proc, d, sock, nl, log_path, owns_dir=owns)
+    b = Bbd(robot, args=args, config=config, loop=loop, log_level="debug", directory=d,
+            remove_dir=owns, env=env, pythonpath=[HERE, ROOT], entry=entry,
+            log_name=f"bbd-{time.monotonic_ns()}.log", ready_timeout=timeout)
+    b.start()
     if wait:
         try:
-            b.ready = nl.wait_for("READY=1", timeout, proc=proc)
-        except TimeoutError as e:
-            out = b.logs()
+            b.wait_ready()
+        except BaseException:
             b.close()
-            raise AssertionError(f"bbd not ready: {e}; log:\n{out}") from None
+            raise
     return b
 
 

@@ -18,20 +18,17 @@ Example::
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from bbctl.sync import SyncClient, SyncSubscription
 from bbd.rpc.schema import Event, Outcome
+from bbd.testing.daemon import DaemonProcess, child_env
 from bbd.testing.notify import NotifyListener
 
 HERE = Path(__file__).resolve().parent
@@ -57,49 +54,29 @@ LOOPS = ["asyncio", *(["uvloop"] if _has_uvloop() else [])]
 TICKS_PER_S = 100
 
 
-@dataclass
-class SimDaemon:
-    """A running `python -m bbd --sim ...` child process."""
+class SimDaemon(DaemonProcess):
+    """A running `python -m bbd --sim ...` child process
+    (`bbd.testing.daemon.DaemonProcess`); ``with`` closes it."""
 
-    proc: subprocess.Popen[bytes]
-    dir: Path
-    socket: str
-    notify: NotifyListener
-    log_path: Path
+    notify: NotifyListener  # always a listener here (READY=1 is how tests wait)
+    proc: subprocess.Popen[bytes]  # started by spawn_sim
 
     def logs(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return "(no log)"
+        return super().logs() or "(no log)"
 
     def client(self, **kw: Any) -> SyncClient:
         return SyncClient(self.socket, **kw)
 
-    def stop(self, timeout: float = 15.0) -> int:
+    def stop(self, timeout: float = 15.0) -> int:  # type: ignore[override]
         """SIGTERM (the daemon disarms first) and wait for the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise AssertionError(f"bbd did not stop on SIGTERM; log:\n{self.logs()}") from None
+        return super().stop(signal.SIGTERM, timeout)
 
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.notify.close()
-        shutil.rmtree(self.dir, ignore_errors=True)
+    def close(self, grace: float = 0.0) -> None:
+        """Kill at once (the test is over) and remove the directory."""
+        super().close(grace)
 
     def __enter__(self) -> SimDaemon:
         return self
-
-    def __exit__(self, t: type[BaseException] | None, e: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
 
 def robot_variant(directory: Path, base: Path, old: str, new: str) -> Path:
@@ -119,51 +96,31 @@ def robot_variant(directory: Path, base: Path, old: str, new: str) -> Path:
 
 
 def daemon_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    for key in ("BBD_CONFIG", "BBD_SOCKET", "NOTIFY_SOCKET", "LISTEN_FDS", "LISTEN_PID"):
-        env.pop(key, None)
-    env.update(extra or {})
-    return env
+    return child_env([ROOT], extra)
 
 
 def spawn_sim(robot: Path = SO101, *, lockstep: bool = True, speed: float | None = None,
               loop: str = "asyncio") -> SimDaemon:
     """Start the daemon without waiting (see `wait_ready`); lockstep by
     default, else ``--sim-speed speed``."""
-    d = Path(tempfile.mkdtemp(prefix="bbd-sim-", dir="/tmp"))
-    sock = str(d / "bbd.sock")
-    cmd = [sys.executable, "-m", "bbd", "--robot", str(robot), "--socket", sock,
-           "--loop", loop, "--log-level", "debug", "--sim"]
-    if lockstep:
-        cmd.append("--sim-lockstep")
-    if speed is not None:
-        cmd += ["--sim-speed", repr(speed)]
-    nl = NotifyListener(abstract=True)
-    log_path = d / "bbd.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                env=daemon_env(nl.env()), cwd=d)
-    return SimDaemon(proc, d, sock, nl, log_path)
+    args = ["--sim", *(["--sim-lockstep"] if lockstep else []),
+            *(["--sim-speed", repr(speed)] if speed is not None else [])]
+    d = SimDaemon(robot, args=args, loop=loop, log_level="debug",
+                  directory=tempfile.mkdtemp(prefix="bbd-sim-", dir="/tmp"), remove_dir=True,
+                  pythonpath=[ROOT])
+    d.start()
+    return d
 
 
 def wait_ready(daemon: SimDaemon, timeout: float = 20.0) -> SimDaemon:
     """Block until READY=1 and the first joint readings; fails with the
     daemon's log if it exits first."""
     deadline = time.monotonic() + timeout
-    while True:
-        try:
-            daemon.notify.wait_for("READY=1", timeout=0.2)
-            break
-        except TimeoutError:
-            if daemon.proc.poll() is not None:
-                daemon.close()
-                raise AssertionError(f"bbd exited with {daemon.proc.returncode} before "
-                                     f"READY; log:\n{daemon.logs()}") from None
-            if time.monotonic() > deadline:
-                daemon.close()
-                raise AssertionError(f"bbd not ready in {timeout} s; log:\n"
-                                     f"{daemon.logs()}") from None
+    try:
+        daemon.wait_ready(timeout)
+    except BaseException:
+        daemon.close()
+        raise
     # READY=1 comes once the bus handshake is done; its first reading reaches
     # the daemon's loop a moment later (even in lockstep: the bus reads once
     # before it waits for the first step). Tests start from a known pose.
@@ -171,9 +128,10 @@ def wait_ready(daemon: SimDaemon, timeout: float = 20.0) -> SimDaemon:
         sensors = c.subscribe(["sensor"], types=["JointState"])
         # subscribed first: a reading either arrived already or is an event to come
         if not c.joints() and sensors.next(max(deadline - time.monotonic(), 0.1)) is None:
+            logs = daemon.logs()
             daemon.close()
             raise AssertionError(f"no joint readings in {timeout} s after start; log:\n"
-                                 f"{daemon.logs()}")
+                                 f"{logs}")
     return daemon
 
 
