@@ -437,7 +437,8 @@ class Daemon:
             await self.server.start_unix(self.socket_path, group=cfg.socket_group or None)
             self.owns_socket = True
             log.info("listening on %s", self.socket_path)
-        self._start_estop(loop, activated[1:], cfg.socket_group or None)
+        main_path = _bound_path(activated[0]) if activated else self.socket_path
+        self._start_estop(loop, activated[1:], main_path, cfg.socket_group or None)
 
         self._watch_status()
         self._status_sent = self.status_text()
@@ -450,19 +451,24 @@ class Daemon:
         log.info("ready: %s", self.status_text())
 
     def _start_estop(self, loop: asyncio.AbstractEventLoop, activated: list[Any],
-                     group: str | None) -> None:
+                     main_path: str | None, group: str | None) -> None:
         """The e-stop socket (bbd/rpc/estop.py): the second socket systemd
-        passed, else bound next to the main one."""
+        passed, else bound next to the main one (`main_path`)."""
         from bbd.rpc.estop import EstopServer
         from bbd.rpc.schema import estop_socket
 
-        assert self.server is not None and self.socket_path is not None
+        assert self.server is not None
         self.estop = EstopServer(_EstopTarget(self, loop), self.server.access)
         if activated:
             self.estop.start_socket(activated[0])
             log.info("e-stop socket passed by systemd")
+        elif main_path is None:
+            log.warning("no e-stop socket: the main socket has no path (abstract or "
+                        "unnamed); safety.disarm on the main socket still works")
+            self.estop = None
+            return
         else:
-            path = estop_socket(self.socket_path)
+            path = estop_socket(main_path)
             self.estop.start_unix(path, group=group)
             log.info("e-stop socket %s", path)
         self.server.stats_sources["estop"] = self.estop.stats
@@ -894,6 +900,15 @@ class _GcMeter:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _bound_path(sock: Any) -> str | None:
+    """The filesystem path a listening AF_UNIX socket is bound to, if any."""
+    try:
+        name = sock.getsockname()
+    except OSError:
+        return None
+    return name if isinstance(name, str) and name else None  # abstract names are bytes
 
 
 def _notifier() -> Notifier:

@@ -133,8 +133,12 @@ def test_exec_lines_use_the_documented_command_line() -> None:
 
 
 def test_socket_matches_the_protocol_and_survives_service_stop() -> None:
-    listen = one(SOCKET, "Socket", "ListenStream")
+    from bbd.rpc.schema import estop_socket
+
+    # main first, the e-stop socket second: the order bbd takes them in
+    listen, estop = values(SOCKET, "Socket", "ListenStream")
     assert listen == "/run/bbd/bbd.sock"  # PROTOCOL.md "Transport" default
+    assert estop == estop_socket(listen)
     assert one(SOCKET, "Socket", "SocketMode") == "0660"
     assert one(SOCKET, "Socket", "SocketGroup") == "bbd"
     # The gotcha: a socket inside the service's RuntimeDirectory= is deleted when
@@ -149,7 +153,7 @@ def test_daemon_config_example_agrees_with_the_socket_unit() -> None:
     from bbd.config import load_daemon_config
 
     cfg = load_daemon_config(REPO / "etc" / "bbd.toml")
-    assert cfg.socket == one(SOCKET, "Socket", "ListenStream")
+    assert cfg.socket == values(SOCKET, "Socket", "ListenStream")[0]
     assert cfg.socket_group == one(SOCKET, "Socket", "SocketGroup")
     assert cfg.state_dir == "/var/lib/" + one(SERVICE, "Service", "StateDirectory")
     assert cfg.robot is not None
