@@ -55,6 +55,18 @@ def test_starts_ready_serves_and_stops_cleanly() -> None:
     assert not directory.exists()  # made by the starter, removed with it
 
 
+def test_a_users_robot_in_the_real_daemon() -> None:
+    from bbctl.sync import SyncClient
+
+    with DaemonProcess(ROBOT, log_level="debug") as d, SyncClient(d.socket) as c:
+        c.run("arm")
+        assert c.state().safety == "armed"
+        assert c.execute_wait("noop").ok
+        assert d.notify is not None and d.notify.wait_for("STATUS=bench-noop: armed, idle", 5)
+    # leaving the block stopped the daemon (SIGTERM, SIGKILL after 5 s) and removed its directory
+    assert not d.alive() and not d.dir.exists()
+
+
 def test_a_daemon_that_fails_to_start_raises_with_its_log(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(ROBOT.read_text().replace('initial_state = "idle"',
