@@ -38,7 +38,7 @@ from typing import Any, TypeVar
 import msgspec
 
 from bbd.rpc.framing import FrameDecoder, encode_frame
-from bbd.testing.daemon import DaemonProcess, child_env
+from bbd.testing.daemon import DaemonProcess, child_env, event_loops
 from bbd.testing.notify import NotifyListener
 
 BENCH = Path(__file__).resolve().parent
@@ -332,11 +332,8 @@ def run(coro: Coroutine[Any, Any, T], loop: str) -> T:
 
 
 def loops_available() -> list[str]:
-    try:
-        import uvloop  # noqa: F401
-    except ImportError:
-        return ["asyncio"]
-    return list(LOOPS)
+    """The installed loops, in the benchmarks' order (uvloop first)."""
+    return [name for name in LOOPS if name in event_loops()]
 
 
 # --------------------------------------------------------------------------- the lean client

@@ -109,6 +109,22 @@ def child_env(pythonpath: Sequence[str | os.PathLike[str]] = (),
     return env
 
 
+def event_loops() -> list[str]:
+    """The ``bbd --loop`` choices installed here: ``asyncio``, and ``uvloop``
+    when it imports (a suite runs its daemon tests on each).
+
+    Example::
+
+        @pytest.fixture(params=event_loops())
+        def loop(request): return request.param
+    """
+    try:
+        import uvloop  # noqa: F401
+    except ImportError:
+        return ["asyncio"]
+    return ["asyncio", "uvloop"]
+
+
 # Every daemon started and not yet reaped: killed when the test process
 # exits, so even a test that forgot close() leaves no robot daemon running.
 _LIVE: weakref.WeakSet[DaemonProcess] = weakref.WeakSet()
@@ -301,6 +317,7 @@ class DaemonProcess:
         except subprocess.TimeoutExpired:
             proc.kill()
             code = proc.wait()
+            _LIVE.discard(self)
             if check:
                 raise self.error(Failure.DID_NOT_STOP, f"bbd did not exit within {timeout} s "
                                  f"of signal {signal.Signals(sig).name}; killed it") from None
@@ -414,4 +431,5 @@ class DaemonProcess:
         return f"<DaemonProcess {state} socket={self.socket}>"
 
 
-__all__ = ["MANAGER_PREFIXES", "DaemonProcess", "DaemonProcessError", "Failure", "child_env"]
+__all__ = ["MANAGER_PREFIXES", "DaemonProcess", "DaemonProcessError", "Failure", "child_env",
+           "event_loops"]

@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from bbd.testing.daemon import DaemonProcess, child_env
+from bbd.testing.daemon import DaemonProcess, child_env, event_loops
 from bbd.testing.notify import NotifyListener, NotifyMessage
 from bbd.testing.wire import RawConn, run_as  # noqa: F401 - the suites' tests import them here
 
@@ -23,15 +23,8 @@ ROOT = HERE.parent.parent
 ROBOT = HERE / "robots" / "itest.toml"
 
 
-def _has_uvloop() -> bool:
-    try:
-        import uvloop  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-LOOPS = ["asyncio", *(["uvloop"] if _has_uvloop() else [])]
+#: event loops the daemon runs on here (`bbd --loop`)
+LOOPS = event_loops()
 
 
 class Daemon(DaemonProcess):

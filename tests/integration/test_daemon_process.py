@@ -13,7 +13,13 @@ from pathlib import Path
 
 import pytest
 
-from bbd.testing.daemon import DaemonProcess, DaemonProcessError, Failure, child_env
+from bbd.testing.daemon import (
+    DaemonProcess,
+    DaemonProcessError,
+    Failure,
+    child_env,
+    event_loops,
+)
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
@@ -183,3 +189,12 @@ def test_spawn_failure_is_an_error_and_cleans_up() -> None:
         d.start()
     assert err.value.failure is Failure.NOT_STARTED
     assert not d.dir.exists()
+
+
+@pytest.mark.parametrize("loop", event_loops())
+def test_each_installed_event_loop_runs_the_daemon(loop: str) -> None:
+    with DaemonProcess(ROBOT, loop=loop, log_level="debug") as d:
+        assert d.ready is not None
+        assert d.stop() == 0
+        assert f"{loop} loop" in d.logs()  # what the daemon itself says it runs on
+    assert event_loops()[0] == "asyncio"

@@ -28,7 +28,7 @@ from typing import Any
 
 from bbctl.sync import SyncClient, SyncSubscription
 from bbd.rpc.schema import Event, Outcome
-from bbd.testing.daemon import DaemonProcess, child_env
+from bbd.testing.daemon import DaemonProcess, child_env, event_loops
 from bbd.testing.notify import NotifyListener
 
 HERE = Path(__file__).resolve().parent
@@ -39,16 +39,8 @@ SO101 = ROOT / "etc" / "robots" / "so101.toml"
 #: a pan joint plus a boom its servo cannot hold up (MoveTo timeout)
 WEAK_BOOM = ROBOTS / "weak_boom.toml"
 
-def _has_uvloop() -> bool:
-    try:
-        import uvloop  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 #: event loops the daemon runs on here (`bbd --loop`)
-LOOPS = ["asyncio", *(["uvloop"] if _has_uvloop() else [])]
+LOOPS = event_loops()
 
 #: bus ticks per simulated second of the example robots ([simulation] rate_hz)
 TICKS_PER_S = 100
