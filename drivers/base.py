@@ -111,14 +111,13 @@ class BusStats:
     sched: str = "other"
 
     def summary(self) -> dict[str, Any]:
-        def pct(values: Sequence[float], p: float) -> float:
-            if not values:
-                return 0.0
-            s = sorted(values)
-            return s[min(len(s) - 1, int(p * len(s)))]
+        def pct(s: Sequence[float], p: float) -> float:  # s sorted
+            return s[min(len(s) - 1, int(p * len(s)))] if s else 0.0
 
-        late = list(self.lateness_us)
-        cpu = list(self.tick_cpu_us)
+        # one sort per series: an isolated bus's child runs this every
+        # STATS_INTERVAL holding the GIL its bus thread waits for (4 sorts: ~1.5 ms)
+        late = sorted(self.lateness_us)
+        cpu = sorted(self.tick_cpu_us)
         return {
             "ticks": self.ticks,
             "missed_ticks": self.missed_ticks,
@@ -128,7 +127,7 @@ class BusStats:
             "lateness_us": {
                 "p50": pct(late, 0.5),
                 "p99": pct(late, 0.99),
-                "max": max(late, default=0.0),
+                "max": late[-1] if late else 0.0,
             },
             "tick_cpu_us": {"p50": pct(cpu, 0.5), "p99": pct(cpu, 0.99)},
             "sched": self.sched,
@@ -258,6 +257,12 @@ class Bus(abc.ABC):
         """Called on the bus thread at arm time: open whatever `emergency_stop`
         needs (for serial buses, a second fd on the same port)."""
 
+    def emergency_ready(self) -> bool:
+        """True when `prepare_emergency` left a path open (e.g. the second fd):
+        `disarm` then sends the emergency torque-off first, without waiting up
+        to a tick for the bus thread. Any thread."""
+        return False
+
     def emergency_stop(self) -> None:
         """Torque off through a fresh, stateless path that does not need the
         bus thread (it may be wedged). Runs on a short-lived thread of its own.
@@ -364,13 +369,24 @@ class Bus(abc.ABC):
             # set first: from here torque may be on, and an e-stop from another
             # thread (cut_torque) acts only on a bus that may be energized
             self.torque_on = True
-            self.torque(True)
+            try:
+                self.torque(True)
+            except BaseException:
+                # not armed: whatever came on goes off again (best effort)
+                with contextlib.suppress(Exception):
+                    self.torque(False)
+                self.torque_on = False
+                raise
 
         await self.call(op, timeout)
 
     async def disarm(self, timeout: float = 1.0) -> bool:
-        """Torque off. Through the bus thread when it answers in time, else
-        through `emergency_stop` on a thread of its own. True when confirmed."""
+        """Torque off. First through the emergency path when one is ready
+        (`emergency_ready`: at once, not a tick later), then through the bus
+        thread, which confirms it (True); only through `emergency_stop` when the
+        bus thread does not answer in time."""
+        if self.torque_on and self.emergency_ready():
+            await self.emergency_disarm(min(timeout, 0.2))
 
         def op() -> None:
             self.torque(False)

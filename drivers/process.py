@@ -49,6 +49,7 @@ import logging
 import multiprocessing
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -82,6 +83,10 @@ STATS_INTERVAL = 0.25
 BEAT_COPY_S = 0.02
 #: the child's bound on a forwarded ping or apply_param; the parent's timeout is the real one
 OP_TIMEOUT = 30.0
+#: the child's GIL switch interval (s): how long a bus thread that woke for its
+#: tick waits for the child's loop (pickling a reading, a stats summary) to
+#: hand the GIL over; CPython's default is 5 ms, more than a 500 Hz period
+CHILD_SWITCH_INTERVAL = 0.0005
 
 
 class Op(enum.Enum):
@@ -179,6 +184,9 @@ class ProcessBus(Bus):
         raise AssertionError("ProcessBus hooks run in the child's bus")
 
     close = read = write = torque = open  # type: ignore[assignment]
+
+    def emergency_ready(self) -> bool:
+        return self._has_emergency  # its own instance, prepared at arm time
 
     def emergency_stop(self) -> None:
         self._estop_bus.emergency_stop()
@@ -282,7 +290,7 @@ class ProcessBus(Bus):
 
         The parent's path first: it skips the hop through the pipe and the
         child's loop, so an e-stop is as quick as in-process."""
-        if self.torque_on and self._has_emergency:
+        if self.torque_on and self.emergency_ready():
             await self.emergency_disarm(min(timeout, 0.2))
             self.torque_on = True  # not confirmed until the child reads it back
         try:
@@ -454,6 +462,7 @@ def child_main(conn: Connection, driver: str, name: str, config: BusConfig,
     # normal priority preempted while it holds the GIL would stall the bus
     # thread behind it. Reset-on-fork: threads started later do not inherit it.
     apply_realtime(name, config.realtime_priority)
+    sys.setswitchinterval(CHILD_SWITCH_INTERVAL)
     asyncio.run(_serve(conn, bus_class(driver)(name, config, actuators), beat))
 
 

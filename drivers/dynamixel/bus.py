@@ -500,6 +500,9 @@ class DynamixelBus(Bus):
             if failed:
                 raise failed[0]
 
+    def emergency_ready(self) -> bool:
+        return self._estop_fd >= 0
+
     def prepare_emergency(self) -> None:
         with self._estop_lock:
             if self._estop_fd < 0:

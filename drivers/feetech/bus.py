@@ -223,17 +223,8 @@ class FeetechBus(Bus):
     def torque(self, on: bool) -> None:
         self._set_torque(on)
 
-    async def disarm(self, timeout: float = 1.0) -> bool:
-        """Torque off now, then confirmed.
-
-        The broadcast torque-off goes out on the emergency fd at once (when
-        armed), so it does not wait up to a tick for the bus thread to pick the
-        request up; the base then turns torque off through the bus thread and
-        reads it back, which is what makes the result True.
-        """
-        if self._estop_fd >= 0:
-            await self.emergency_disarm(min(timeout, 0.2))
-        return await super().disarm(timeout)
+    def emergency_ready(self) -> bool:
+        return self._estop_fd >= 0
 
     def prepare_emergency(self) -> None:
         with self._estop_lock:
