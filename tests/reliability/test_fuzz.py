@@ -228,7 +228,9 @@ async def _dispatch_all(bodies: list[bytes], chunk: int) -> list[Any]:
     for i in range(0, len(wire), chunk):
         conn.data_received(wire[i:i + chunk])
     deadline = asyncio.get_running_loop().time() + 5.0
-    while conn.tasks:
+    # until every request is answered and every command it started has ended
+    # (an `execute` of `hold` without wait answers at once, its command runs on)
+    while conn.tasks or runtime.stats()["running"]:
         runtime.cancel(all=True)  # ends the waits on `hold`
         await asyncio.sleep(0.01)
         assert asyncio.get_running_loop().time() < deadline, "requests never answered"
