@@ -73,17 +73,25 @@ def wire_lateness(times: list[float], rate: float) -> tuple[Dist, int, float]:
 
     The grid's phase is not known from outside, but lateness is one-sided:
     frames bunch just after their deadlines. So each arrival's phase within a
-    period is taken, and the grid is put at the end of the largest empty stretch
-    of phases (circularly): every frame is then less than one period late, and
-    the least late one is late by 0 (the fixed cost from deadline to wire).
+    period is taken, and the grid is put where the frames' mean lateness
+    (their phase after the grid, circularly) is least: the least late frame is
+    then late by 0 (the fixed cost from deadline to wire) and every frame less
+    than one period late. (An earlier version put the grid at the end of the
+    largest empty stretch of phases; once outliers under load spread over the
+    whole period, that stretch could lie inside the cluster, and an idle
+    p50 read several hundred µs.)
+
+    With the phases p sorted and the grid at p[k], the sum of lateness is
+    sum(p) - n * p[k] + k * period (the k phases before it wrap), so the best
+    grid is found in one pass.
     """
     if len(times) < 3:
         return Dist.of([]), 0, math.nan
     period = 1.0 / rate
     t0 = times[0]
     phases = sorted((t - t0) % period for t in times)
-    gaps = [(phases[(i + 1) % len(phases)] - phases[i]) % period for i in range(len(phases))]
-    start = phases[(max(range(len(gaps)), key=gaps.__getitem__) + 1) % len(phases)]
+    n, total = len(phases), math.fsum(phases)
+    start = phases[min(range(n), key=lambda k: total - n * phases[k] + k * period)]
     late = [((t - t0 - start) % period) * 1e6 for t in times]
     slots = {math.floor((t - t0 - start) / period) for t in times}
     missed = max(slots) - min(slots) + 1 - len(slots)

@@ -20,6 +20,12 @@ is a parent-side proxy with the same loop-side interface: `start`, `ready`,
   the loop), and `emergency_stop` uses it.
 - The child ignores SIGINT/SIGTERM (the parent stops it) and, when the parent
   goes away while torque is on, disarms before it exits.
+- Timing in the child: `realtime_priority` puts its bus thread, its loop and
+  its heartbeat thread under SCHED_FIFO (every thread that takes the GIL in
+  steady state; `drivers.base.apply_realtime`); its GIL switch interval is
+  `CHILD_SWITCH_INTERVAL` (0.5 ms, not 5), so a bus thread due for its tick
+  waits at most that long for the loop; what exists after open is frozen
+  out of the cyclic GC.
 
 Limit: closures cannot cross processes. `call(fn)` runs `fn` in the parent,
 and `fn` must call exactly one of this class's `scan`, `ping` or
