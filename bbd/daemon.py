@@ -46,6 +46,7 @@ if TYPE_CHECKING:
     from bbd.params import ParamStore
     from bbd.robot import Robot
     from bbd.rpc.estop import EstopServer
+    from bbd.rpc.guardian import Guardian
     from bbd.rpc.server import Server
     from bbd.runtime import Runtime
     from bbd.systemd import Notifier
@@ -137,6 +138,7 @@ class Options:
     sim_speed: float = 1.0
     sim_lockstep: bool = False
     emulate: bool = False
+    no_guardian: bool = False
     loop: str = "auto"
     check_config: bool = False
     export_urdf: str | None = None  # write the robot's URDF here ("-" = stdout), exit
@@ -168,6 +170,9 @@ def parser() -> argparse.ArgumentParser:
                    help="advance the simulation only on the sim.step method")
     p.add_argument("--emulate", action="store_true",
                    help="run every serial bus against an emulated servo chain (pty)")
+    p.add_argument("--no-guardian", action="store_true",
+                   help="serve the e-stop socket from threads in this process, without "
+                   "the e-stop guardian process (docs/protocol.md \"The e-stop socket\")")
     p.add_argument("--loop", choices=["auto", "uvloop", "asyncio"], default="auto",
                    help="event loop (auto: uvloop when installed)")
     p.add_argument("--state-dir", metavar="DIR",
@@ -196,6 +201,7 @@ def parse_args(argv: list[str] | None = None) -> Options:
         sim_speed=ns.sim_speed,
         sim_lockstep=ns.sim_lockstep,
         emulate=ns.emulate,
+        no_guardian=ns.no_guardian,
         loop=ns.loop,
         check_config=ns.check_config,
         export_urdf=ns.export_urdf,
@@ -336,7 +342,14 @@ class Daemon:
         self.notifier: Notifier | None = None
         self.socket_path: str | None = None
         self.owns_socket = False
+        #: the daemon's own e-stop server (behind the guardian, bbd/rpc/guardian.py)
         self.estop: EstopServer | None = None
+        self.estop_path: str | None = None  # the e-stop socket, when bound here
+        self.estop_socket: Any = None  # its listening socket
+        self.guardian: Guardian | None = None
+        self._estop_fallback: EstopServer | None = None  # serving it when no guardian
+        self._estop_internal = ""
+        self._estop_target: Any = None
         self.started_at = time.time()
         self._stop = asyncio.Event()
         self._stop_reason = ""
@@ -438,7 +451,7 @@ class Daemon:
             self.owns_socket = True
             log.info("listening on %s", self.socket_path)
         main_path = _bound_path(activated[0]) if activated else self.socket_path
-        self._start_estop(loop, activated[1:], main_path, cfg.socket_group or None)
+        await self._start_estop(loop, activated[1:], main_path, cfg.socket_group or None)
 
         self._watch_status()
         self._status_sent = self.status_text()
@@ -450,28 +463,108 @@ class Daemon:
         self._start_watchdog()
         log.info("ready: %s", self.status_text())
 
-    def _start_estop(self, loop: asyncio.AbstractEventLoop, activated: list[Any],
-                     main_path: str | None, group: str | None) -> None:
-        """The e-stop socket (bbd/rpc/estop.py): the second socket systemd
-        passed, else bound next to the main one (`main_path`)."""
+    async def _start_estop(self, loop: asyncio.AbstractEventLoop, activated: list[Any],
+                           main_path: str | None, group: str | None) -> None:
+        """The e-stop socket (docs/protocol.md "The e-stop socket"): the second
+        socket systemd passed, else bound next to the main one (`main_path`).
+        The guardian process (bbd/rpc/guardian.py) serves it; the daemon's own
+        e-stop server (bbd/rpc/estop.py) answers the guardian on an abstract
+        socket, and serves the e-stop socket itself when there is no guardian."""
+        import secrets
+        import socket as socket_mod
+
         from bbd.rpc.estop import EstopServer
         from bbd.rpc.schema import estop_socket
+        from bbd.rpc.server import bind_unix
 
         assert self.server is not None
-        self.estop = EstopServer(_EstopTarget(self, loop), self.server.access)
+        self._estop_target = _EstopTarget(self, loop)
         if activated:
-            self.estop.start_socket(activated[0])
+            public = activated[0]
             log.info("e-stop socket passed by systemd")
         elif main_path is None:
             log.warning("no e-stop socket: the main socket has no path (abstract or "
                         "unnamed); safety.disarm on the main socket still works")
-            self.estop = None
             return
         else:
-            path = estop_socket(main_path)
-            self.estop.start_unix(path, group=group)
-            log.info("e-stop socket %s", path)
-        self.server.stats_sources["estop"] = self.estop.stats
+            self.estop_path = estop_socket(main_path)
+            public = bind_unix(self.estop_path, group=group)
+            log.info("e-stop socket %s", self.estop_path)
+        self.estop_socket = public
+        self.estop = EstopServer(self._estop_target, self.server.access)
+        internal = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
+        self._estop_internal = f"\0bbd-estop-{os.getpid()}-{secrets.token_hex(4)}"
+        internal.bind(self._estop_internal)
+        internal.listen(64)
+        self.estop.start_socket(internal)
+        self.server.stats_sources["estop"] = self._estop_stats
+        await self._start_guardian()
+
+    async def _start_guardian(self) -> None:
+        """(Re)spawn the guardian for the current buses; the in-process
+        fallback serves the e-stop socket if it cannot start."""
+        from bbd.rpc.guardian import Guardian, GuardianSpec, guarded_buses
+
+        if self.estop_socket is None or self.server is None:
+            return
+        if self.opts.no_guardian:
+            self._serve_estop_in_process("--no-guardian")
+            return
+        buses = [] if self.hardware is None else \
+            [(n, slot.bus) for n, slot in self.hardware.slots.items()]
+        level = logging.getLevelName(logging.getLogger().getEffectiveLevel()).lower()
+        spec = GuardianSpec(robot=self._estop_target.robot, internal=self._estop_internal,
+                            access=self.server.access, buses=guarded_buses(buses),
+                            log_level=level)
+        loop = asyncio.get_running_loop()
+
+        def exited(code: int) -> None:  # on the guardian's watch thread
+            with contextlib.suppress(RuntimeError):  # the loop has closed
+                loop.call_soon_threadsafe(self._guardian_exited, new, code)
+
+        new = Guardian(self.estop_socket, spec, on_exit=exited)
+        try:
+            await asyncio.to_thread(new.start)
+        except Exception as e:
+            log.error("e-stop guardian: %s", e)
+            self._serve_estop_in_process("the guardian did not start")
+            return
+        old, self.guardian = self.guardian, new
+        if old is not None:
+            await asyncio.to_thread(old.stop)
+        if self._estop_fallback is not None:  # the guardian serves it again
+            fallback, self._estop_fallback = self._estop_fallback, None
+            fallback.detach()
+        log.info("e-stop guardian pid %s: its own path to %s", new.pid,
+                 ", ".join(b.name for b in spec.buses) or "no bus")
+
+    def _guardian_exited(self, guardian: Any, code: int) -> None:
+        if guardian is not self.guardian:
+            return  # an old one, replaced on purpose
+        self.guardian = None
+        log.error("e-stop guardian exited (code %s)", code)
+        self._serve_estop_in_process("the guardian exited")
+
+    def _serve_estop_in_process(self, why: str) -> None:
+        from bbd.rpc.estop import EstopServer
+
+        if self._estop_fallback is not None or self.estop_socket is None:
+            return
+        assert self.server is not None
+        log.warning("e-stop socket served in process (%s): an e-stop then shares the "
+                    "daemon's GIL", why)
+        self._estop_fallback = EstopServer(self._estop_target, self.server.access)
+        self._estop_fallback.start_socket(self.estop_socket)
+
+    def _estop_stats(self) -> dict[str, Any]:
+        assert self.estop is not None
+        out = self.estop.stats()
+        out["path"] = self.estop_path
+        out["guardian_pid"] = self.guardian.pid if self.guardian is not None else None
+        out["served_by"] = "guardian" if self.guardian is not None else "daemon"
+        if self._estop_fallback is not None:
+            out["served"] += self._estop_fallback.served
+        return out
 
     async def _build_runtime(self, robot: Robot) -> Runtime:
         from bbd.runtime import Runtime
@@ -576,9 +669,9 @@ class Daemon:
         if self.socket_path and self.owns_socket:
             with contextlib.suppress(OSError):
                 os.unlink(self.socket_path)
-        if self.estop is not None and self.estop.path:
+        if self.estop_path:
             with contextlib.suppress(OSError):
-                os.unlink(self.estop.path)
+                os.unlink(self.estop_path)
         os._exit(EXIT_FORCED)
 
     def _on_sighup(self) -> None:
@@ -662,6 +755,7 @@ class Daemon:
         self._serve_params()
         self._watch_status()
         await self._start_hardware(new.robot)
+        await self._start_guardian()  # its own paths to the new buses
 
     # ---- status and watchdog
     def status_text(self) -> str:
@@ -771,8 +865,16 @@ class Daemon:
                 except Exception:
                     log.exception("saving the parameters failed")
             await self._stop_hardware()
-        if self.estop is not None:  # open to the last: it works while the buses stop
-            await asyncio.to_thread(self.estop.close)
+        # the e-stop socket stays open to the last: it works while the buses stop
+        if self.guardian is not None:
+            await asyncio.to_thread(self.guardian.stop)
+        for es in (self._estop_fallback, self.estop):
+            if es is not None:
+                await asyncio.to_thread(es.close)
+        if self.estop_path:
+            from bbd.rpc.server import remove_socket
+
+            remove_socket(self.estop_path)
         if self.server is not None:
             await self.server.close(grace=1.0)
         for t in list(self._tasks):

@@ -165,6 +165,10 @@ class Bus(abc.ABC):
     estimated: ClassVar[bool] = False
     #: registers parameters may be bound to, by name (see `apply_param`)
     bindable: ClassVar[Mapping[str, BindableRegister]] = {}
+    #: True when `emergency_stop` of a never-started instance works from any
+    #: process (a second fd on a serial port): the e-stop guardian (a child
+    #: process, bbd/rpc/guardian.py) then sends it itself
+    emergency_any_process: ClassVar[bool] = False
 
     def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
         self.name = name

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import select
 import socket
 import struct
 import threading
@@ -75,8 +77,10 @@ class EstopTarget(Protocol):
         """Torque off on every bus now, from this thread; per bus what happened."""
         ...
 
-    def disarm(self, reason: str) -> Future[str]:
-        """The loop's full e-stop (cancel all, disarm, confirm): its safety state."""
+    def disarm(self, reason: str) -> Future[Any]:
+        """The loop's full e-stop (cancel all, disarm, confirm): its safety
+        state (str), or the daemon's whole answer (`SafetyResult`, when the
+        target forwards to the daemon: the guardian)."""
         ...
 
     def safety_state(self) -> str:
@@ -104,6 +108,7 @@ class EstopServer:
         self._conns: set[socket.socket] = set()
         self._lock = threading.Lock()
         self._closing = False
+        self._wake_r = self._wake_w = -1
         self.served = 0
         self.last_cut_ms: float | None = None
 
@@ -115,21 +120,34 @@ class EstopServer:
         self.path = path
 
     def start_socket(self, sock: socket.socket) -> None:
-        """Serve a listening socket (bound here or passed by systemd)."""
-        sock.setblocking(True)
+        """Serve a listening socket (bound here, passed by systemd, or shared
+        with the guardian process: several may accept on it)."""
         self._sock = sock
+        self._wake_r, self._wake_w = os.pipe()
         self._accept_thread = threading.Thread(target=self._accept, name="estop-accept",
                                                daemon=True)
         self._accept_thread.start()
 
     def close(self) -> None:
-        """Stop accepting, close every connection, unlink a socket bound here."""
-        self._closing = True
-        sock, self._sock = self._sock, None
+        """Stop accepting, close the listening socket and every connection,
+        unlink a socket bound here."""
+        sock = self._sock
+        self.detach()
         if sock is not None:
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_RDWR)  # wakes the thread blocked in accept
             sock.close()
+        if self.path is not None:
+            from bbd.rpc.server import remove_socket
+
+            remove_socket(self.path)
+
+    def detach(self) -> None:
+        """Stop accepting and close every connection, but leave the listening
+        socket open (another process may serve it)."""
+        self._closing = True
+        self._sock = None
+        if self._wake_w >= 0:
+            with contextlib.suppress(OSError):
+                os.write(self._wake_w, b"x")  # wakes the accept thread
         with self._lock:
             conns = list(self._conns)
         for c in conns:
@@ -137,10 +155,11 @@ class EstopServer:
                 c.shutdown(socket.SHUT_RDWR)
         if self._accept_thread is not None:
             self._accept_thread.join(2.0)
-        if self.path is not None:
-            from bbd.rpc.server import remove_socket
-
-            remove_socket(self.path)
+        for fd in (self._wake_r, self._wake_w):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._wake_r = self._wake_w = -1
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
@@ -151,13 +170,20 @@ class EstopServer:
     # ---- threads
 
     def _accept(self) -> None:
-        while not self._closing and self._sock is not None:
+        sock, wake = self._sock, self._wake_r
+        while not self._closing and sock is not None:
             try:
-                conn, _ = self._sock.accept()
+                ready = select.select([sock.fileno(), wake], [], [])[0]
+                if self._closing or wake in ready:
+                    return
+                # non-blocking: another process sharing the socket may take it first
+                conn = _accept_now(sock)
             except OSError:
                 if self._closing:
                     return
                 time.sleep(0.05)  # EMFILE and the like: do not spin
+                continue
+            if conn is None:
                 continue
             with self._lock:
                 full = len(self._conns) >= self.max_connections
@@ -261,7 +287,14 @@ class EstopServer:
                     _summary(torque), cut_ms)
         confirmed, message = True, ""
         try:
-            state = self.target.disarm(reason).result(self.confirm_timeout)
+            got = self.target.disarm(reason).result(self.confirm_timeout)
+            if isinstance(got, schema.SafetyResult):  # the guardian: the daemon answered
+                for bus, what in got.torque_off.items():
+                    if torque.get(bus) != "sent":
+                        torque[bus] = what
+                state, confirmed, message = got.state, got.confirmed, got.message
+            else:
+                state = got
         except FutureTimeout:
             confirmed = False
             message = (f"torque-off sent, but the daemon did not confirm the disarm within "
@@ -279,6 +312,17 @@ _METHODS = frozenset({Method.HELLO.value, Method.PING.value, Method.SAFETY_DISAR
 _REQUEST = msgspec.msgpack.Decoder(schema.Request)
 _DISARM_PARAMS = msgspec.msgpack.Decoder(schema.SafetyDisarmParams)
 _ENCODER = msgspec.msgpack.Encoder()
+
+
+def _accept_now(sock: socket.socket) -> socket.socket | None:
+    """accept(2) without blocking (the fd's O_NONBLOCK may be shared with
+    another process, so it is not touched); None when nothing was waiting."""
+    try:
+        conn, _ = sock.accept()
+    except (BlockingIOError, InterruptedError):
+        return None
+    conn.setblocking(True)
+    return conn
 
 
 def _encode_error(req_id: int | None, e: BbdError) -> bytes:

@@ -199,6 +199,7 @@ class DynamixelBus(Bus):
     """X-series servos on one port. See the module doc."""
 
     driver = "dynamixel"
+    emergency_any_process = True  # a second fd on the port
     bindable = {
         name: BindableRegister(name, 0, top, needs_torque_off=reg.value.area is Area.EEPROM,
                                doc=doc)

@@ -95,6 +95,7 @@ class FeetechBus(Bus):
     """
 
     driver = "feetech"
+    emergency_any_process = True  # a second fd on the port
     acceleration: int = 0
     bindable = {
         name: BindableRegister(name, 0, top, needs_torque_off=reg.reg.area is Area.EEPROM,

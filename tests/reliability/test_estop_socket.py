@@ -9,14 +9,16 @@ main socket's `safety.disarm` keeps working as before.
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from bbd_rel import new_dir, start, until, write_robot
+from bbd_rel import new_dir, robot_file, start, until, write_robot
 
 from bbctl.sync import SyncClient
 from bbd.rpc.schema import SafetyResult, estop_socket
@@ -68,6 +70,7 @@ def _arm_and_hold(c: SyncClient, rig: Rig) -> str:
 
 def test_estop_turns_torque_off_while_the_event_loop_is_blocked(rig: Rig,
                                                                  c: SyncClient) -> None:
+    assert c.stats()["estop"]["served_by"] == "guardian"
     hold = _arm_and_hold(c, rig)
     busy_s = 2.5
     ends: list[float] = []
@@ -101,9 +104,10 @@ def test_estop_turns_torque_off_while_the_event_loop_is_blocked(rig: Rig,
     assert c.state().safety == "disarmed"
 
 
-def test_estop_when_disarmed_sends_nothing_and_says_so(rig: Rig, c: SyncClient) -> None:
+def test_estop_when_disarmed_still_sends_the_torque_off(rig: Rig, c: SyncClient) -> None:
+    # the guardian does not know the state: it sends the (harmless) torque-off anyway
     r = c.estop("test: already disarmed")
-    assert (r.state, r.torque_off, r.confirmed) == ("disarmed", {"arm": "off"}, True)
+    assert (r.state, r.torque_off, r.confirmed) == ("disarmed", {"arm": "sent"}, True)
 
 
 def test_the_estop_socket_answers_only_what_it_serves(rig: Rig, c: SyncClient) -> None:
@@ -122,3 +126,40 @@ def test_main_socket_safety_disarm_still_works(rig: Rig, c: SyncClient) -> None:
     _arm_and_hold(c, rig)
     assert c.disarm("test: main socket") == "disarmed"
     until(lambda: rig.torque() == [0, 0], 2, "torque off")
+
+
+def test_a_dead_guardian_leaves_the_estop_to_the_daemon(rig: Rig, c: SyncClient) -> None:
+    """Last in this module: the guardian is killed, the daemon serves the e-stop
+    socket from its own threads, and an e-stop still turns torque off."""
+    pid = c.stats()["estop"]["guardian_pid"]
+    assert pid and rig.d.pid != pid
+    os.kill(pid, signal.SIGKILL)
+    until(lambda: c.stats()["estop"]["served_by"] == "daemon", 5, "the daemon serving it")
+    assert "e-stop guardian exited" in rig.d.logs()
+    _arm_and_hold(c, rig)
+    r = c.estop("test: no guardian")
+    assert r.state == "disarmed" and r.confirmed and r.torque_off == {"arm": "sent"}
+    until(lambda: rig.torque() == [0, 0], 2, "torque off")
+
+
+def test_the_guardian_goes_when_the_daemon_is_killed() -> None:
+    d = start(robot=robot_file("rel.toml"))
+    try:
+        with d.client() as c:
+            pid = c.stats()["estop"]["guardian_pid"]
+        assert pid
+        os.kill(d.pid, signal.SIGKILL)
+        # its stdin reaches EOF when the daemon is gone: it exits, no orphan
+        until(lambda: not _alive(pid), 5, "the guardian gone")
+    finally:
+        d.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (not yet reaped by init) counts as gone
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().split(") ", 1)[1][0] != "Z"
