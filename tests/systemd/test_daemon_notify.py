@@ -417,6 +417,11 @@ def test_daemon_runs_under_the_units_seccomp_rules(start: Any) -> None:
         out = c.execute_wait("move_to", {"positions": {"shoulder_pan": 0.3}}, timeout=20)
         assert out.ok, out
         c.run("disarm")
+        # the e-stop guardian (a child process, SCHED_FIFO) runs under the same rules
+        assert c.stats()["estop"]["served_by"] == "guardian", bbd.logs()
+        c.run("arm")
+        r = c.estop("sandbox")
+        assert (r.state, r.confirmed, r.torque_off) == ("disarmed", True, {"sim": "sent"}), r
     bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)
     assert bbd.stop() == 0, bbd.logs()
     assert "Operation not permitted" not in bbd.logs()
