@@ -165,10 +165,11 @@ class Bus(abc.ABC):
     estimated: ClassVar[bool] = False
     #: registers parameters may be bound to, by name (see `apply_param`)
     bindable: ClassVar[Mapping[str, BindableRegister]] = {}
-    #: True when `emergency_stop` of a never-started instance works from any
-    #: process (a second fd on a serial port): the e-stop guardian (a child
-    #: process, bbd/rpc/guardian.py) then sends it itself
-    emergency_any_process: ClassVar[bool] = False
+    #: for a serial bus: the bytes that turn every servo's torque off when
+    #: written on any fd of `config.port` (a broadcast, sent twice). The e-stop
+    #: guardian process (bbd/rpc/guardian.py) then sends them itself; None:
+    #: only this process can (the daemon's e-stop threads do it)
+    emergency_frame: ClassVar[bytes | None] = None
 
     def __init__(self, name: str, config: BusConfig, actuators: Sequence[Actuator]) -> None:
         self.name = name

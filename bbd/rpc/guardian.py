@@ -5,8 +5,10 @@ event loop, but they share its GIL. Under a saturating RPC load the GIL
 holder is itself preempted often, so an e-stop thread still waited several
 ms (p99 5.7-8 ms measured, even under SCHED_FIFO). The guardian has a GIL of
 its own, runs under SCHED_FIFO when allowed (`LimitRTPRIO=` in bbd.service),
-and holds its own emergency path to every serial bus (a second fd on the
-port, the same broadcast torque-off the driver sends). On `safety.disarm` it
+and holds its own emergency path to every serial bus: a second fd on the
+port and the bytes the driver's emergency path writes there
+(`Bus.emergency_frame`, a broadcast torque-off). It imports no driver and no
+asyncio: about 17 MB. On `safety.disarm` it
 sends that torque-off first, then forwards the request to the daemon's
 in-process e-stop server (an abstract socket) for the rest (cut the buses it
 cannot reach, hold goals, cancel commands, disarm, confirm) and answers with
@@ -35,11 +37,14 @@ import contextlib
 import logging
 import os
 import pickle
+import select
 import signal
 import socket
 import subprocess
 import sys
+import termios
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -47,7 +52,6 @@ from typing import Any
 
 import msgspec
 
-from bbd.config import BusConfig
 from bbd.rpc import schema
 from bbd.rpc.estop import CONFIRM_TIMEOUT, EstopServer
 from bbd.rpc.framing import FrameDecoder, encode_frame
@@ -60,12 +64,12 @@ GUARDIAN_PRIORITY = 30
 
 @dataclass
 class GuardedBus:
-    """A bus the guardian reaches on its own: how to build the driver's
-    never-started instance whose `emergency_stop` it calls."""
+    """A serial bus the guardian reaches on its own: its port and the bytes
+    that turn every servo's torque off there."""
 
     name: str
-    config: BusConfig
-    actuators: list[Any]
+    port: str
+    frame: bytes
 
 
 @dataclass
@@ -80,19 +84,68 @@ class GuardianSpec:
 
 
 def guarded_buses(buses: Sequence[tuple[str, Any]]) -> list[GuardedBus]:
-    """The buses (name, Bus) whose driver's emergency path works from another
-    process (`Bus.emergency_any_process`)."""
+    """The buses (name, Bus) whose driver has an `emergency_frame` (an
+    isolated bus: its driver's)."""
     from drivers import bus_class
 
     out: list[GuardedBus] = []
     for name, bus in buses:
         try:
-            cls = bus_class(bus.config.driver)
+            frame = bus_class(bus.config.driver).emergency_frame
         except (KeyError, AttributeError):
             continue
-        if getattr(cls, "emergency_any_process", False):
-            out.append(GuardedBus(name, bus.config, list(bus.actuators)))
+        if frame and bus.config.port:
+            out.append(GuardedBus(name, str(bus.config.port), frame))
     return out
+
+
+class _Port:
+    """One guarded bus in the child: an fd kept open on the port (reopened
+    when the adapter went away), the frame written whole, drained."""
+
+    def __init__(self, bus: GuardedBus) -> None:
+        self.bus = bus
+        self.fd = -1
+        with contextlib.suppress(OSError):  # not there now: opened at e-stop time
+            self.fd = self._open()
+
+    def _open(self) -> int:
+        # write-only, no controlling tty, no flock: works next to the bus's own open
+        return os.open(self.bus.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+
+    def send(self) -> None:
+        errors: list[str] = []
+        for fresh in (False, True):
+            if fresh or self.fd < 0:
+                if self.fd >= 0:
+                    with contextlib.suppress(OSError):
+                        os.close(self.fd)
+                    self.fd = -1
+                try:
+                    self.fd = self._open()
+                except OSError as e:
+                    errors.append(f"open {self.bus.port}: {e.strerror or e}")
+                    break
+            try:
+                _write_all(self.fd, self.bus.frame)
+                with contextlib.suppress(OSError):
+                    termios.tcdrain(self.fd)  # on the wire, not just in a buffer
+                return
+            except OSError as e:
+                errors.append(f"{'fresh' if fresh else 'open'} fd: {e.strerror or e}")
+        raise OSError("; ".join(errors))
+
+
+def _write_all(fd: int, data: bytes, budget: float = 0.05) -> None:
+    view = memoryview(data)
+    deadline = time.monotonic() + budget
+    while view:
+        try:
+            view = view[os.write(fd, view):]
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise
+            select.select([], [fd], [], 0.005)
 
 
 class Guardian:
@@ -164,21 +217,21 @@ class Guardian:
 class _Target:
     """The guardian's EstopTarget: its own emergency paths, then the daemon."""
 
-    def __init__(self, spec: GuardianSpec, buses: list[tuple[str, Any]]) -> None:
+    def __init__(self, spec: GuardianSpec, ports: list[_Port]) -> None:
         self.spec = spec
-        self.buses = buses
+        self.ports = ports
         self.robot = spec.robot
         self._enc = msgspec.msgpack.Encoder()
 
     def cut_torque(self) -> dict[str, str]:
         out: dict[str, str] = {}
-        for name, bus in self.buses:
+        for port in self.ports:
             try:
-                bus.emergency_stop()
-            except Exception as e:
-                out[name] = f"failed: {e}"
+                port.send()
+            except OSError as e:
+                out[port.bus.name] = f"failed: {e}"
             else:
-                out[name] = "sent"
+                out[port.bus.name] = "sent"
         return out
 
     def disarm(self, reason: str) -> Future[Any]:
@@ -223,35 +276,36 @@ def child_main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     spec: GuardianSpec = pickle.load(sys.stdin.buffer)
-    from bbd.daemon import setup_logging
+    from bbd.logs import setup_logging
 
     setup_logging(spec.log_level)
     sys.setswitchinterval(0.0005)
-    from drivers import bus_class
-    from drivers.base import apply_realtime
-
-    policy = apply_realtime("estop-guardian", GUARDIAN_PRIORITY)
-    buses: list[tuple[str, Any]] = []
-    for b in spec.buses:
-        bus = bus_class(b.config.driver)(b.name, b.config, b.actuators)
-        with contextlib.suppress(Exception):  # not there now: a fresh open at e-stop time
-            bus.prepare_emergency()
-        buses.append((b.name, bus))
-    server = EstopServer(_Target(spec, buses), spec.access, spec.confirm_timeout + 1.5)
+    policy = _realtime(GUARDIAN_PRIORITY)
+    ports = [_Port(b) for b in spec.buses]
+    server = EstopServer(_Target(spec, ports), spec.access, spec.confirm_timeout + 1.5)
     server.start_socket(socket.socket(fileno=fd))
     os.write(ready_fd, b"1")
     os.close(ready_fd)
     log.info("pid %d serving the e-stop socket (%s; own path to %s)", os.getpid(), policy,
-             ", ".join(n for n, _ in buses) or "no bus")
+             ", ".join(p.bus.name for p in ports) or "no bus")
     # until the daemon goes away (it closes our stdin, or it died)
     while sys.stdin.buffer.read(4096):
         pass
     # no server.close(): shutting the listening socket down would shut the
     # daemon's copy too (one socket, two fds); exiting closes ours
-    for _, bus in buses:
-        with contextlib.suppress(Exception):
-            bus.close()
     return 0
+
+
+def _realtime(priority: int) -> str:
+    """SCHED_FIFO for this process's threads (they inherit it), if allowed."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        log.info("SCHED_FIFO %d not allowed (%s): normal priority (LimitRTPRIO= in "
+                 "bbd.service allows it)", priority, e)
+        return "other"
+    return f"fifo {priority}"
 
 
 if __name__ == "__main__":

@@ -29,14 +29,13 @@ import inspect
 import logging
 import math
 import os
-import pwd
 import socket
 import stat
 import struct
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, cast
 
 import msgspec
@@ -44,6 +43,7 @@ import msgspec
 import bbd
 from bbd.errors import BbdError, ErrorKind
 from bbd.rpc import schema
+from bbd.rpc.access import AccessPolicy
 from bbd.rpc.framing import DEFAULT_MAX_FRAME, FrameDecoder, FrameTooLarge, encode_frame
 from bbd.rpc.schema import Method, Role
 
@@ -56,71 +56,6 @@ log = logging.getLogger("bbd.rpc")
 ExtraHandler = Callable[[Mapping[str, Any]], Awaitable[Any]]
 _PEERCRED = struct.Struct("3i")
 _HAS_PEERCRED = hasattr(socket, "SO_PEERCRED")
-
-
-# --------------------------------------------------------------------------- access
-
-
-@dataclass
-class AccessPolicy:
-    """Roles from peer credentials (PROTOCOL.md "Access", config ``[access]``).
-
-    uid 0 and the daemon's own uid are always operators. `operators` and
-    `observers` list user names and ``@group`` names. With `operators` empty,
-    members of `default_group` are operators. With `observers` empty, every
-    other peer is an observer; with `observers` set, a peer in neither list gets
-    role `none` (only `hello` and `ping`).
-
-    Example::
-
-        policy = AccessPolicy(operators=["alice", "@robotics"])
-        policy.role_for(uid=1000, gid=1000)     # Role.OPERATOR if alice or in robotics
-    """
-
-    operators: list[str] = field(default_factory=list)
-    observers: list[str] = field(default_factory=list)
-    default_group: str = "bbd"
-    daemon_uid: int = field(default_factory=os.getuid)
-    _cache: dict[tuple[int, int], Role] = field(default_factory=dict, repr=False)
-
-    def role_for(self, uid: int, gid: int) -> Role:
-        """The role of a peer. Name and group lookups are cached per (uid, gid):
-        NSS may be slow and connections are frequent."""
-        if uid in (0, self.daemon_uid):
-            return Role.OPERATOR
-        key = (uid, gid)
-        cached = self._cache.get(key)
-        if cached is None:
-            cached = self._compute(uid, gid)
-            self._cache[key] = cached
-        return cached
-
-    def _compute(self, uid: int, gid: int) -> Role:
-        names = _principals(uid, gid)
-        operators = self.operators or [f"@{self.default_group}"]
-        if names & set(operators):
-            return Role.OPERATOR
-        if not self.observers or names & set(self.observers):
-            return Role.OBSERVER
-        return Role.NONE
-
-
-def _principals(uid: int, gid: int) -> set[str]:
-    """The user's name and ``@group`` for each group the user is in."""
-    out: set[str] = set()
-    try:
-        user = pwd.getpwuid(uid).pw_name
-    except KeyError:
-        user = None
-    gids = {gid}
-    if user is not None:
-        out.add(user)
-        with contextlib.suppress(KeyError, OSError):
-            gids.update(os.getgrouplist(user, gid))
-    for g in gids:
-        with contextlib.suppress(KeyError):
-            out.add("@" + grp.getgrgid(g).gr_name)
-    return out
 
 
 # --------------------------------------------------------------------------- limits

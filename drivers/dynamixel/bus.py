@@ -199,7 +199,9 @@ class DynamixelBus(Bus):
     """X-series servos on one port. See the module doc."""
 
     driver = "dynamixel"
-    emergency_any_process = True  # a second fd on the port
+    # twice: a frame that collides with a wedged thread's bytes is dropped by
+    # the servos, the second one then lands
+    emergency_frame = codec.write(codec.BROADCAST_ID, Reg.TORQUE_ENABLE.address, b"\x00") * 2
     bindable = {
         name: BindableRegister(name, 0, top, needs_torque_off=reg.value.area is Area.EEPROM,
                                doc=doc)
@@ -510,16 +512,12 @@ class DynamixelBus(Bus):
                 self._estop_fd = self._open_estop()
 
     def emergency_stop(self) -> None:
-        packet = codec.write(codec.BROADCAST_ID, Reg.TORQUE_ENABLE.address, b"\x00")
         with self._estop_lock:
             fd, fresh = self._estop_fd, False
             if fd < 0:
                 fd, fresh = self._open_estop(), True
             try:
-                # twice: a frame that collides with a wedged thread's bytes is
-                # dropped by the servos, the second one then lands
-                os.write(fd, packet)
-                os.write(fd, packet)
+                os.write(fd, self.emergency_frame)
             except OSError as e:
                 if not fresh:
                     with contextlib.suppress(OSError):

@@ -95,7 +95,8 @@ class FeetechBus(Bus):
     """
 
     driver = "feetech"
-    emergency_any_process = True  # a second fd on the port
+    # twice: a frame of the bus thread's cut mid-way cannot swallow both
+    emergency_frame = ESTOP_PACKET * 2
     acceleration: int = 0
     bindable = {
         name: BindableRegister(name, 0, top, needs_torque_off=reg.reg.area is Area.EEPROM,
@@ -506,7 +507,7 @@ class FeetechBus(Bus):
 
 
 def _send_estop(fd: int) -> None:
-    _write_all(fd, ESTOP_PACKET * 2)
+    _write_all(fd, FeetechBus.emergency_frame)
     with contextlib.suppress(termios.error, OSError):
         termios.tcdrain(fd)  # on the wire, not just in a buffer
 

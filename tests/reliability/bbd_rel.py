@@ -168,3 +168,43 @@ def clean(c: SyncClient) -> None:
 
 def iter_lines(path: Path) -> Iterator[str]:
     yield from path.read_text(errors="replace").splitlines()
+
+
+class EmuRig:
+    """The real daemon driving two STS3215 servos emulated in this process on
+    a real pty (`drivers.emulation.PtyLink`), robot ``emu.toml.in``: the test
+    sees the servos' registers (torque on or off) while the daemon runs its
+    real driver, pyserial and watchdog against them.
+
+    Example::
+
+        rig = EmuRig()
+        with rig.d.client() as c:
+            c.run("arm")
+            assert rig.torque() == [1, 1]
+        rig.close()
+    """
+
+    def __init__(self) -> None:
+        from drivers.emulation import PtyLink
+        from drivers.feetech.emulator import FeetechChain
+
+        self.dir = new_dir()
+        self.chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+        self.link = PtyLink(self.chain, link=self.dir / "arm.tty").start()
+        robot = write_robot(self.dir, "emu.toml.in", port=str(self.dir / "arm.tty"))
+        self.d = start(robot=robot, directory=self.dir)
+
+    def torque(self) -> list[int]:
+        """Torque Enable of servos 1 and 2, as the emulated chain holds it."""
+        from drivers.feetech.table import Reg
+
+        with self.chain.lock:
+            return [self.chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2)]
+
+    def close(self) -> None:
+        import shutil
+
+        self.d.close()
+        self.link.stop()
+        shutil.rmtree(self.dir, ignore_errors=True)

@@ -10,7 +10,6 @@ main socket's `safety.disarm` keeps working as before.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import threading
 import time
@@ -18,31 +17,12 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from bbd_rel import new_dir, robot_file, start, until, write_robot
+from bbd_rel import EmuRig, robot_file, start, until
 
 from bbctl.sync import SyncClient
 from bbd.rpc.schema import SafetyResult, estop_socket
-from drivers.emulation import PtyLink
-from drivers.feetech.emulator import FeetechChain
-from drivers.feetech.table import Reg
 
-
-class Rig:
-    def __init__(self) -> None:
-        self.dir = new_dir()
-        self.chain = FeetechChain({1: "sts3215", 2: "sts3215"})
-        self.link = PtyLink(self.chain, link=self.dir / "arm.tty").start()
-        robot = write_robot(self.dir, "emu.toml.in", port=str(self.dir / "arm.tty"))
-        self.d = start(robot=robot, directory=self.dir)
-
-    def torque(self) -> list[int]:
-        with self.chain.lock:
-            return [self.chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2)]
-
-    def close(self) -> None:
-        self.d.close()
-        self.link.stop()
-        shutil.rmtree(self.dir, ignore_errors=True)
+Rig = EmuRig
 
 
 @pytest.fixture(scope="module")

@@ -22,33 +22,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bbd_rel import DRIVER_ENTRY, Bbd, new_dir, robot_file, start, until, write_robot
+from bbd_rel import DRIVER_ENTRY, Bbd, EmuRig, new_dir, robot_file, start, until
 
 from bbctl.base import RpcError
 from bbctl.sync import SyncClient, SyncSubscription
-from drivers.emulation import PtyLink
 from drivers.feetech.codec import StatusError
-from drivers.feetech.emulator import FeetechChain
-from drivers.feetech.table import Reg
 
 
-class Rig:
+class Rig(EmuRig):
     """The daemon and the emulated chain it drives."""
-
-    def __init__(self) -> None:
-        self.dir = new_dir()
-        self.chain = FeetechChain({1: "sts3215", 2: "sts3215"})
-        self.link = PtyLink(self.chain, link=self.dir / "arm.tty").start()
-        robot = write_robot(self.dir, "emu.toml.in", port=str(self.dir / "arm.tty"))
-        self.d = start(robot=robot, directory=self.dir)
 
     def bus(self, c: SyncClient) -> dict[str, Any]:
         stats: dict[str, Any] = c.stats()["hardware"]["arm"]
         return stats
-
-    def torque(self) -> list[int]:
-        with self.chain.lock:
-            return [self.chain.get(i, Reg.TORQUE_ENABLE) for i in (1, 2)]
 
     def reset(self, c: SyncClient) -> None:
         """Back to a healthy, disarmed robot with the bus up."""
@@ -65,13 +51,6 @@ class Rig:
         elif c.state().safety != "disarmed":
             c.disarm("test reset")
         until(lambda: c.state().safety == "disarmed", 5, "disarmed")
-
-    def close(self) -> None:
-        self.d.close()
-        self.link.stop()
-        import shutil
-
-        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
