@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,3 +106,31 @@ def test_one_passed_socket_gets_an_estop_socket_next_to_it(workdir: Path) -> Non
         d.close(grace=0)
         os.close(fd)
         main.close()
+
+
+def test_a_reload_gives_the_guardian_the_new_buses_and_the_estop_stays(workdir: Path) -> None:
+    d = DaemonProcess(ROBOT, socket=workdir / "bbd.sock", directory=workdir,
+                      remove_dir=False, pythonpath=[HERE, REPO])
+    try:
+        d.start()
+        ready = d.wait_ready()
+        with SyncClient(d.socket) as c:
+            old = c.stats()["estop"]["guardian_pid"]
+            assert old
+            assert d.notify is not None
+            d.send_signal(signal.SIGHUP)
+            reloading = d.notify.wait_for("RELOADING=1", 10, after=ready, proc=d.proc)
+            d.notify.wait_for("READY=1", 20, after=reloading, proc=d.proc)
+            new = c.stats()["estop"]["guardian_pid"]
+            assert new and new != old
+            assert c.stats()["estop"]["served_by"] == "guardian"
+            c.run("arm")
+            r = c.estop("after reload")
+            assert (r.state, r.confirmed) == ("disarmed", True)
+        with pytest.raises(ProcessLookupError):
+            for _ in range(100):  # the old one is stopped, not left behind
+                os.kill(old, 0)
+                time.sleep(0.02)
+        assert d.stop() == 0
+    finally:
+        d.close(grace=0)
