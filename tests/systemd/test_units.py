@@ -23,7 +23,7 @@ SD = REPO / "systemd"
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze not installed")
 SANDBOX = Path(__file__).with_name("sandbox.py")
-SECURITY_MAX = 1.0  # the exposure score recorded in systemd/README.md is 0.6
+SECURITY_MAX = 1.0  # the exposure score recorded in systemd/README.md is 0.8
 
 
 def parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:
