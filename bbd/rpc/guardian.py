@@ -100,27 +100,51 @@ def guarded_buses(buses: Sequence[tuple[str, Any]]) -> list[GuardedBus]:
 
 
 class _Port:
-    """One guarded bus in the child: an fd kept open on the port (reopened
-    when the adapter went away), the frame written whole, drained."""
+    """One guarded bus in the child: an fd kept open on the port, the frame
+    written whole, drained.
+
+    An fd on an unplugged USB adapter is dropped at once (`check`, POLLHUP):
+    held, it would keep the kernel from giving the replugged adapter its old
+    name (ttyUSB0 would come back as ttyUSB1, and a robot file naming ttyUSB0
+    could not reopen its bus). It is opened again once the port is back."""
 
     def __init__(self, bus: GuardedBus) -> None:
         self.bus = bus
         self.fd = -1
-        with contextlib.suppress(OSError):  # not there now: opened at e-stop time
-            self.fd = self._open()
+        self.lock = threading.Lock()
+        self.check()
 
     def _open(self) -> int:
         # write-only, no controlling tty, no flock: works next to the bus's own open
         return os.open(self.bus.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
 
+    def _drop(self) -> None:
+        if self.fd >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = -1
+
+    def check(self) -> None:
+        """Drop an fd whose device hung up; open one when the port is there."""
+        with self.lock:
+            if self.fd >= 0:
+                p = select.poll()
+                p.register(self.fd, select.POLLHUP | select.POLLERR | select.POLLNVAL)
+                if p.poll(0):
+                    self._drop()
+            if self.fd < 0:
+                with contextlib.suppress(OSError):  # not there now: retried
+                    self.fd = self._open()
+
     def send(self) -> None:
+        with self.lock:
+            self._send()
+
+    def _send(self) -> None:
         errors: list[str] = []
         for fresh in (False, True):
             if fresh or self.fd < 0:
-                if self.fd >= 0:
-                    with contextlib.suppress(OSError):
-                        os.close(self.fd)
-                    self.fd = -1
+                self._drop()
                 try:
                     self.fd = self._open()
                 except OSError as e:
@@ -282,6 +306,8 @@ def child_main(argv: list[str]) -> int:
     sys.setswitchinterval(0.0005)
     policy = _realtime(GUARDIAN_PRIORITY)
     ports = [_Port(b) for b in spec.buses]
+    threading.Thread(target=_watch_ports, args=(ports,), name="estop-ports",
+                     daemon=True).start()
     server = EstopServer(_Target(spec, ports), spec.access, spec.confirm_timeout + 1.5)
     server.start_socket(socket.socket(fileno=fd))
     os.write(ready_fd, b"1")
@@ -294,6 +320,17 @@ def child_main(argv: list[str]) -> int:
     # no server.close(): shutting the listening socket down would shut the
     # daemon's copy too (one socket, two fds); exiting closes ours
     return 0
+
+
+#: how often the guardian looks for a hung-up or returned port (s)
+PORT_CHECK_S = 0.25
+
+
+def _watch_ports(ports: list[_Port]) -> None:
+    while True:
+        time.sleep(PORT_CHECK_S)
+        for p in ports:
+            p.check()
 
 
 def _realtime(priority: int) -> str:

@@ -9,6 +9,7 @@ main socket's `safety.disarm` keeps working as before.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -105,6 +106,37 @@ def test_the_estop_socket_answers_only_what_it_serves(rig: Rig, c: SyncClient) -
 def test_main_socket_safety_disarm_still_works(rig: Rig, c: SyncClient) -> None:
     _arm_and_hold(c, rig)
     assert c.disarm("test: main socket") == "disarmed"
+    until(lambda: rig.torque() == [0, 0], 2, "torque off")
+
+
+def _fds_on(pid: int, path: str) -> list[str]:
+    out = []
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            # a vanished device reads "<path> (deleted)"
+            if os.readlink(f"/proc/{pid}/fd/{fd}").split(" (deleted)")[0] == path:
+                out.append(fd)
+    return out
+
+
+def test_the_guardian_lets_go_of_an_unplugged_adapter_and_finds_it_again(
+        rig: Rig, c: SyncClient) -> None:
+    """Held, an fd on a vanished USB adapter keeps its name (ttyUSB0) from the
+    replugged one; the guardian drops it and reopens the port once it is back."""
+    guardian = c.stats()["estop"]["guardian_pid"]
+    pts = os.path.realpath(rig.dir / "arm.tty")
+    assert _fds_on(guardian, pts), "the guardian keeps an fd on the port"
+    rig.link.unplug()
+    until(lambda: not _fds_on(guardian, pts), 2, "the guardian dropping the dead fd")
+    rig.link.replug()
+    until(lambda: c.stats()["hardware"]["arm"]["state"] == "up", 15, "the bus back up")
+    new_pts = os.path.realpath(rig.dir / "arm.tty")
+    until(lambda: _fds_on(guardian, new_pts), 2, "the guardian on the new port")
+    if c.state().safety == "error":
+        c.force_disarm()
+    _arm_and_hold(c, rig)
+    r = c.estop("test: after replug")
+    assert r.state == "disarmed" and r.torque_off == {"arm": "sent"}, r
     until(lambda: rig.torque() == [0, 0], 2, "torque off")
 
 
