@@ -443,6 +443,10 @@ class Daemon:
             self.estop_path = estop_socket(main_path)
             public = bind_unix(self.estop_path, group=group)
             log.info("e-stop socket %s", self.estop_path)
+        # non-blocking (a flag of the socket itself, shared by every process
+        # holding it): whoever loses a race for a connection is not stuck in
+        # accept(2) and can still be told to stop
+        public.setblocking(False)
         self.estop_socket = public
         self.estop = EstopServer(self._estop_target, self.server.access)
         internal = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
