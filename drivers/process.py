@@ -441,6 +441,12 @@ class ProcessBus(Bus):
 
     def _die(self, fault: BusFault) -> None:
         self._fault_sent = True
+        if fault.fault == "unplugged":
+            # the adapter is gone: an fd still open on it would keep the kernel
+            # from giving the replugged one its name (ttyUSB0 back as ttyUSB1);
+            # the emergency path opens a fresh one if it is needed
+            with contextlib.suppress(Exception):
+                self._estop_bus.close()
         super()._die(fault)
 
     def _hand_off_remote(self, samples: dict[str, Sample], ts: float) -> None:

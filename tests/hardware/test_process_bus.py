@@ -222,6 +222,46 @@ def test_a_fault_in_the_child_reaches_the_parent_once_with_its_facts(tmp_path: P
     asyncio.run(main())
 
 
+def test_an_unplugged_isolated_bus_lets_go_of_the_port(tmp_path: Path) -> None:
+    """The parent's emergency fd (opened at arm time) is closed when the child
+    reports the adapter gone: held, it would keep a replugged USB adapter from
+    getting its old name back."""
+    from bbd.hardware import resolve_actuators
+
+    def fds_on(path: str) -> int:
+        n = 0
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                target = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                continue
+            n += target.split(" (deleted)")[0] == path
+        return n
+
+    async def main() -> None:
+        chain = FeetechChain({1: "sts3215", 2: "sts3215"})
+        with PtyLink(chain, link=tmp_path / "tty") as link:
+            robot = load_robot_text(robot_text(link.path))
+            bus = ProcessBus("arm", robot.buses["arm"], resolve_actuators(robot, "arm"))
+            faults: list[Any] = []
+            bus.start(asyncio.get_running_loop(), on_state=lambda *a: None,
+                      on_fault=faults.append)
+            try:
+                await asyncio.wait_for(bus.ready, 30.0)
+                pts = link._slave_path  # the pty behind the stable name
+                emulator = fds_on(pts)  # the emulator keeps the pty's slave open too
+                await bus.arm()
+                assert fds_on(pts) == emulator + 1, "the parent's emergency fd, from arm"
+                link.unplug()  # closes the emulator's side
+                await until(lambda: faults)
+                assert faults[0].fault == "unplugged"
+                assert fds_on(pts) == 0
+            finally:
+                await asyncio.to_thread(bus.stop)
+
+    asyncio.run(main())
+
+
 def test_call_forwards_only_the_named_operations(tmp_path: Path) -> None:
     async def main() -> None:
         async with isolated(tmp_path) as (_, hw, link):
