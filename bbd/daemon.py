@@ -459,20 +459,27 @@ class Daemon:
 
     async def _start_guardian(self) -> None:
         """(Re)spawn the guardian for the current buses; the in-process
-        fallback serves the e-stop socket if it cannot start."""
+        fallback serves the e-stop socket if it cannot start. Without a serial
+        bus there is nothing the guardian could reach itself (the simulation,
+        a PCA9685 and a topology-only robot are cut in this process anyway), so
+        the daemon serves it and saves the process."""
         from bbd.rpc.guardian import Guardian, GuardianSpec, guarded_buses
 
         if self.estop_socket is None or self.server is None:
             return
-        if self.opts.no_guardian:
-            self._serve_estop_in_process("--no-guardian")
-            return
         buses = [] if self.hardware is None else \
             [(n, slot.bus) for n, slot in self.hardware.slots.items()]
+        guarded = guarded_buses(buses)
+        if self.opts.no_guardian or not guarded:
+            if self.guardian is not None:  # a reload took the serial buses away
+                gone, self.guardian = self.guardian, None
+                await asyncio.to_thread(gone.stop)
+            self._serve_estop_in_process(
+                "--no-guardian" if self.opts.no_guardian else "no serial bus", quiet=True)
+            return
         level = logging.getLevelName(logging.getLogger().getEffectiveLevel()).lower()
         spec = GuardianSpec(robot=self._estop_target.robot, internal=self._estop_internal,
-                            access=self.server.access, buses=guarded_buses(buses),
-                            log_level=level)
+                            access=self.server.access, buses=guarded, log_level=level)
         loop = asyncio.get_running_loop()
 
         def exited(code: int) -> None:  # on the guardian's watch thread
@@ -502,14 +509,14 @@ class Daemon:
         log.error("e-stop guardian exited (code %s)", code)
         self._serve_estop_in_process("the guardian exited")
 
-    def _serve_estop_in_process(self, why: str) -> None:
+    def _serve_estop_in_process(self, why: str, quiet: bool = False) -> None:
         from bbd.rpc.estop import EstopServer
 
         if self._estop_fallback is not None or self.estop_socket is None:
             return
         assert self.server is not None
-        log.warning("e-stop socket served in process (%s): an e-stop then shares the "
-                    "daemon's GIL", why)
+        log.log(logging.INFO if quiet else logging.WARNING, "e-stop socket served in "
+                "process (%s): an e-stop then shares the daemon's GIL", why)
         self._estop_fallback = EstopServer(self._estop_target, self.server.access)
         self._estop_fallback.start_socket(self.estop_socket)
 

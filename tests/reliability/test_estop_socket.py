@@ -155,14 +155,27 @@ def test_a_dead_guardian_leaves_the_estop_to_the_daemon(rig: Rig, c: SyncClient)
 
 
 def test_the_guardian_goes_when_the_daemon_is_killed() -> None:
+    other = EmuRig()
+    try:
+        with other.d.client() as c:
+            pid = c.stats()["estop"]["guardian_pid"]
+        assert pid
+        os.kill(other.d.pid, signal.SIGKILL)
+        # its stdin reaches EOF when the daemon is gone: it exits, no orphan
+        until(lambda: not _alive(pid), 5, "the guardian gone")
+    finally:
+        other.close()
+
+
+def test_without_a_serial_bus_the_daemon_serves_the_estop_itself() -> None:
+    """Nothing for a guardian to reach on its own: no extra process."""
     d = start(robot=robot_file("rel.toml"))
     try:
         with d.client() as c:
-            pid = c.stats()["estop"]["guardian_pid"]
-        assert pid
-        os.kill(d.pid, signal.SIGKILL)
-        # its stdin reaches EOF when the daemon is gone: it exits, no orphan
-        until(lambda: not _alive(pid), 5, "the guardian gone")
+            st = c.stats()["estop"]
+            assert (st["served_by"], st["guardian_pid"]) == ("daemon", None)
+            r = c.estop("test: no buses")
+            assert (r.state, r.confirmed, r.torque_off) == ("disarmed", True, {})
     finally:
         d.close()
 

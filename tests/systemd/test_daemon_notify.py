@@ -417,12 +417,36 @@ def test_daemon_runs_under_the_units_seccomp_rules(start: Any) -> None:
         out = c.execute_wait("move_to", {"positions": {"shoulder_pan": 0.3}}, timeout=20)
         assert out.ok, out
         c.run("disarm")
-        # the e-stop guardian (a child process, SCHED_FIFO) runs under the same rules
-        assert c.stats()["estop"]["served_by"] == "guardian", bbd.logs()
+        # no serial bus: the daemon's own threads serve the e-stop socket
+        assert c.stats()["estop"]["served_by"] == "daemon", bbd.logs()
         c.run("arm")
         r = c.estop("sandbox")
         assert (r.state, r.confirmed, r.torque_off) == ("disarmed", True, {"sim": "sent"}), r
     bbd.notify.wait_for("WATCHDOG=1", 5, after=ready, proc=bbd.proc)
+    assert bbd.stop() == 0, bbd.logs()
+    assert "Operation not permitted" not in bbd.logs()
+
+
+def test_the_estop_guardian_runs_under_the_units_seccomp_rules(start: Any) -> None:
+    """The guardian (a child process: fork, exec, SCHED_FIFO, its own fd on
+    each serial port) under the unit's rules, on --emulate's serial buses."""
+    spec = importlib.util.spec_from_file_location("bbd_sandbox", SANDBOX)
+    assert spec is not None and spec.loader is not None
+    sandbox = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sandbox)
+    if (why := sandbox.available()) is not None:
+        pytest.skip(why)
+    bbd = start("--emulate", robot=REPO / "etc" / "robots" / "so101.toml", loop="uvloop",
+                entry=(str(SANDBOX), str(REPO / "systemd" / "bbd.service"),
+                       sys.executable, "-m", "bbd"))
+    bbd.ready()
+    with bbd.client() as c:
+        st = c.stats()["estop"]
+        assert st["served_by"] == "guardian" and st["guardian_pid"], bbd.logs()
+        c.run("arm")
+        r = c.estop("sandbox")
+        assert (r.state, r.confirmed) == ("disarmed", True), r
+        assert set(r.torque_off.values()) == {"sent"}, r
     assert bbd.stop() == 0, bbd.logs()
     assert "Operation not permitted" not in bbd.logs()
 

@@ -109,8 +109,9 @@ def test_one_passed_socket_gets_an_estop_socket_next_to_it(workdir: Path) -> Non
 
 
 def test_a_reload_gives_the_guardian_the_new_buses_and_the_estop_stays(workdir: Path) -> None:
-    d = DaemonProcess(ROBOT, socket=workdir / "bbd.sock", directory=workdir,
-                      remove_dir=False, pythonpath=[HERE, REPO])
+    # a Feetech bus whose adapter is missing: the guardian guards its port anyway
+    d = DaemonProcess(HERE / "robots" / "downbus.toml", socket=workdir / "bbd.sock",
+                      directory=workdir, remove_dir=False, pythonpath=[HERE, REPO])
     try:
         d.start()
         ready = d.wait_ready()
@@ -124,9 +125,9 @@ def test_a_reload_gives_the_guardian_the_new_buses_and_the_estop_stays(workdir: 
             new = c.stats()["estop"]["guardian_pid"]
             assert new and new != old
             assert c.stats()["estop"]["served_by"] == "guardian"
-            c.run("arm")
             r = c.estop("after reload")
-            assert (r.state, r.confirmed) == ("disarmed", True)
+            # the guardian could not open the missing port; the daemon knows it is off
+            assert (r.state, r.confirmed, r.torque_off) == ("disarmed", True, {"head": "off"})
         with pytest.raises(ProcessLookupError):
             for _ in range(100):  # the old one is stopped, not left behind
                 os.kill(old, 0)
