@@ -42,7 +42,6 @@ import signal
 import socket
 import subprocess
 import sys
-import termios
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -55,6 +54,7 @@ import msgspec
 from bbd.rpc import schema
 from bbd.rpc.estop import CONFIRM_TIMEOUT, EstopServer
 from bbd.rpc.framing import FrameDecoder, encode_frame
+from bbd.tty import write_frame
 
 log = logging.getLogger("bbd.rpc.guardian")
 
@@ -151,25 +151,11 @@ class _Port:
                     errors.append(f"open {self.bus.port}: {e.strerror or e}")
                     break
             try:
-                _write_all(self.fd, self.bus.frame)
-                with contextlib.suppress(OSError):
-                    termios.tcdrain(self.fd)  # on the wire, not just in a buffer
+                write_frame(self.fd, self.bus.frame)
                 return
             except OSError as e:
                 errors.append(f"{'fresh' if fresh else 'open'} fd: {e.strerror or e}")
         raise OSError("; ".join(errors))
-
-
-def _write_all(fd: int, data: bytes, budget: float = 0.05) -> None:
-    view = memoryview(data)
-    deadline = time.monotonic() + budget
-    while view:
-        try:
-            view = view[os.write(fd, view):]
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                raise
-            select.select([], [fd], [], 0.005)
 
 
 class Guardian:

@@ -40,6 +40,7 @@ import serial
 
 from bbd.config import BusConfig
 from bbd.errors import BbdError, BusFault, ErrorKind
+from bbd.tty import write_frame
 from drivers.base import Actuator, BindableRegister, Bus, Sample
 from drivers.feetech import codec
 from drivers.feetech.codec import BROADCAST_ID, Corrupt, Packet, StatusError, StreamParser
@@ -507,23 +508,7 @@ class FeetechBus(Bus):
 
 
 def _send_estop(fd: int) -> None:
-    _write_all(fd, FeetechBus.emergency_frame)
-    with contextlib.suppress(termios.error, OSError):
-        termios.tcdrain(fd)  # on the wire, not just in a buffer
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    deadline = time.monotonic() + 0.05
-    while view:
-        try:
-            n = os.write(fd, view)
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                raise
-            select.select([], [fd], [], 0.005)
-            continue
-        view = view[n:]
+    write_frame(fd, FeetechBus.emergency_frame)
 
 
 def _tick_map(act: Actuator, m: Model) -> TickMap:
