@@ -423,10 +423,6 @@ class Daemon:
         The guardian process (bbd/rpc/guardian.py) serves it; the daemon's own
         e-stop server (bbd/rpc/estop.py) answers the guardian on an abstract
         socket, and serves the e-stop socket itself when there is no guardian."""
-        import secrets
-        import socket as socket_mod
-
-        from bbd.rpc.estop import EstopServer
         from bbd.rpc.schema import estop_socket
         from bbd.rpc.server import bind_unix
 
@@ -448,14 +444,26 @@ class Daemon:
         # accept(2) and can still be told to stop
         public.setblocking(False)
         self.estop_socket = public
-        self.estop = EstopServer(self._estop_target, self.server.access)
+        self.server.stats_sources["estop"] = self._estop_stats
+        await self._start_guardian()
+
+    def _serve_guardian_link(self) -> None:
+        """The daemon's e-stop server for the guardian, on an abstract socket;
+        made the first time a guardian is needed."""
+        import secrets
+        import socket as socket_mod
+
+        from bbd.rpc.estop import EstopServer
+
+        if self.estop is not None:
+            return
+        assert self.server is not None
         internal = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
         self._estop_internal = f"\0bbd-estop-{os.getpid()}-{secrets.token_hex(4)}"
         internal.bind(self._estop_internal)
         internal.listen(64)
+        self.estop = EstopServer(self._estop_target, self.server.access)
         self.estop.start_socket(internal)
-        self.server.stats_sources["estop"] = self._estop_stats
-        await self._start_guardian()
 
     async def _start_guardian(self) -> None:
         """(Re)spawn the guardian for the current buses; the in-process
@@ -477,6 +485,7 @@ class Daemon:
             self._serve_estop_in_process(
                 "--no-guardian" if self.opts.no_guardian else "no serial bus", quiet=True)
             return
+        self._serve_guardian_link()
         level = logging.getLevelName(logging.getLogger().getEffectiveLevel()).lower()
         spec = GuardianSpec(robot=self._estop_target.robot, internal=self._estop_internal,
                             access=self.server.access, buses=guarded, log_level=level)
@@ -521,14 +530,16 @@ class Daemon:
         self._estop_fallback.start_socket(self.estop_socket)
 
     def _estop_stats(self) -> dict[str, Any]:
-        assert self.estop is not None
-        out = self.estop.stats()
-        out["path"] = self.estop_path
-        out["guardian_pid"] = self.guardian.pid if self.guardian is not None else None
-        out["served_by"] = "guardian" if self.guardian is not None else "daemon"
-        if self._estop_fallback is not None:
-            out["served"] += self._estop_fallback.served
-        return out
+        parts = [s.stats() for s in (self.estop, self._estop_fallback) if s is not None]
+        cuts = [p["last_cut_ms"] for p in parts if p["last_cut_ms"] is not None]
+        return {
+            "path": self.estop_path,
+            "connections": sum(p["connections"] for p in parts),
+            "served": sum(p["served"] for p in parts),
+            "last_cut_ms": cuts[-1] if cuts else None,
+            "guardian_pid": self.guardian.pid if self.guardian is not None else None,
+            "served_by": "guardian" if self.guardian is not None else "daemon",
+        }
 
     async def _build_runtime(self, robot: Robot) -> Runtime:
         from bbd.runtime import Runtime
